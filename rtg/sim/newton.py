@@ -1,0 +1,176 @@
+"""Batched projected Newton for the per-step minimisation of Ψ, intersection-free at every iterate.
+
+Each iteration: PSD-projected Newton direction (batched Cholesky), a trust region on the body
+displacement (which keeps the broad phase valid), a conservative-advancement bound on the step
+(no vertex can reach the body it faces along the linearly interpolated poses), then backtracking
+until Ψ decreases (Armijo). Convergence is scale-aware: the Newton step's largest vertex
+displacement ``|Δc| + r|Δθ|`` falls below ``tolerance`` (a length). Every batch element carries its
+own step size, iteration count, final gradient norm and converged flag.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+from rtg.sim.problem import ActivePairs, StepProblem
+
+__all__ = ["NewtonOptions", "NewtonInfo", "newton_solve"]
+
+
+@dataclass(frozen=True)
+class NewtonOptions:
+    """Newton solver settings.
+
+    Attributes:
+        max_iterations: iteration cap; elements that hit it come back with ``converged=False``.
+        tolerance: convergence threshold on the largest vertex displacement of a Newton step
+            (length units; raised to ``1e-5`` in float32).
+        max_step: trust region on each body's translation per iteration; the broad phase keeps
+            pairs within ``2 * max_step`` of contact.
+        max_rotation: trust region on each body's rotation per iteration (radians).
+        hessian: ``"exact"``: the exact Hessian of Ψ, replaced by its eigenvalue-clamped PSD
+            projection where it is not positive definite (quadratic convergence); or
+            ``"gauss_newton"``: every contact, friction and hinge stencil projected to PSD by
+            dropping its rigid-map curvature (always PSD, but only linearly convergent).
+        ccd: bound every step by conservative advancement (no vertex can reach another body along
+            the interpolated poses; rigorous, but slow in sliding contact) instead of rejecting
+            steps whose end poses overlap (exact separating-axis test plus vertex-inside test).
+        ccd_safety: fraction of the current gap a vertex may travel in one iteration (``ccd``).
+        max_line_search: backtracking halvings before an element is declared stalled.
+    """
+
+    max_iterations: int = 100
+    tolerance: float = 1e-9
+    max_step: float = 0.25
+    max_rotation: float = 0.5
+    hessian: str = "exact"
+    ccd: bool = False
+    ccd_safety: float = 0.9
+    max_line_search: int = 40
+
+    def __post_init__(self):
+        for name in ("max_iterations", "max_line_search"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("tolerance", "max_step", "max_rotation"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.hessian not in ("exact", "gauss_newton"):
+            raise ValueError(f"hessian must be 'exact' or 'gauss_newton', got {self.hessian!r}")
+        if not 0 < self.ccd_safety < 1:
+            raise ValueError(f"ccd_safety must be in (0, 1), got {self.ccd_safety}")
+
+
+class NewtonInfo(NamedTuple):
+    """Per-element solver statistics."""
+
+    iterations: torch.Tensor  # (B,) long
+    grad_norm: torch.Tensor  # (B,) ∞-norm of ∇Ψ at the returned poses
+    converged: torch.Tensor  # (B,) bool
+
+
+def newton_solve(problem: StepProblem, p_init: torch.Tensor, options: NewtonOptions) -> tuple[torch.Tensor, NewtonInfo]:
+    """Minimise ``problem``'s Ψ from the feasible start ``p_init (B, N, 3)``.
+
+    Returns:
+        The poses and a :class:`NewtonInfo`. The poses are always finite and intersection-free
+        (every accepted iterate is); elements that did not converge are flagged, never hidden.
+    """
+    p = p_init.clone()
+    B = p.shape[0]
+    radius = problem.scene.radius
+    tol = options.tolerance if p.dtype == torch.float64 else max(options.tolerance, 1e-5)
+    margin = 2 * options.max_step
+    iterations = torch.zeros(B, dtype=torch.long, device=p.device)
+    converged = torch.zeros(B, dtype=torch.bool, device=p.device)
+    running = torch.ones(B, dtype=torch.bool, device=p.device)
+    for _ in range(options.max_iterations):
+        pairs = problem.active_pairs(p, margin)
+        ev = problem.evaluate(p, pairs, order=2, project=options.hessian == "gauss_newton")
+        dx = _newton_direction(ev.hess, ev.grad).reshape(p.shape)
+        disp = (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)
+        newly = running & (disp <= tol)
+        converged |= newly
+        running &= ~newly
+        if not running.any():
+            break
+        dx = torch.where(running[:, None, None], dx, torch.zeros_like(dx))
+        alpha = _trust_region(dx, options)
+        if options.ccd:
+            alpha = alpha * _conservative_advancement(p, dx, pairs, ev.pair_distance, radius, options)
+        p, accepted = _line_search(problem, pairs, p, dx, alpha, ev.value, ev.grad, running, options)
+        iterations += running.long()
+        running &= accepted
+    grad = problem.evaluate(p, problem.active_pairs(p, margin), order=1).grad
+    return p, NewtonInfo(iterations, grad.abs().amax(-1), converged)
+
+
+def _newton_direction(hess: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """Solve ``H dx = -g``; where ``H`` is not positive definite, use its PSD projection.
+
+    The projection clamps the eigenvalues of the whole step Hessian at ``1e-8`` of its mean
+    diagonal (an eigendecomposition only for the elements whose Cholesky factorisation failed).
+    """
+    scale = hess.diagonal(dim1=-2, dim2=-1).abs().mean(-1)
+    eye = torch.eye(hess.shape[-1], dtype=hess.dtype, device=hess.device)
+    floor = 1e-8 * scale
+    chol, info = torch.linalg.cholesky_ex(hess + (1e-14 * scale)[:, None, None] * eye)
+    dx = torch.cholesky_solve(-grad[..., None], chol).squeeze(-1)
+    bad = (info > 0) | ~torch.isfinite(dx).all(-1)
+    if bad.any():
+        evals, evecs = torch.linalg.eigh(hess[bad])
+        evals = torch.maximum(evals, floor[bad, None])
+        proj = (evecs.transpose(-1, -2) @ -grad[bad][..., None]).squeeze(-1) / evals
+        dx[bad] = (evecs @ proj[..., None]).squeeze(-1)
+    return dx
+
+
+def _trust_region(dx: torch.Tensor, options: NewtonOptions) -> torch.Tensor:
+    lin = dx[..., :2].norm(dim=-1).amax(-1)
+    rot = dx[..., 2].abs().amax(-1)
+    tiny = torch.finfo(dx.dtype).tiny
+    return torch.minimum(options.max_step / lin.clamp_min(tiny), options.max_rotation / rot.clamp_min(tiny)).clamp(max=1.0)
+
+
+def _conservative_advancement(p, dx, pairs: ActivePairs, distance, radius, options: NewtonOptions) -> torch.Tensor:
+    """Largest step fraction along ``dx`` for which no active pair can come into contact.
+
+    The vertices of body i, seen in the frame of body j, travel at most
+    ``|Δc_ij|(1 + |Δθ_j|) + r_i|Δθ_i - Δθ_j| + |Δθ_j||c_ij|`` along the interpolated poses; the
+    polygons cannot touch while that stays below their current distance (for convex polygons the
+    distance is the smallest vertex-to-polygon distance, both ways).
+    """
+    B = p.shape[0]
+    alpha = torch.ones(B, dtype=p.dtype, device=p.device)
+    if pairs.b.numel() == 0:
+        return alpha
+    b, i, j = pairs.b, pairs.i, pairs.j
+    dci = dx[b, i, :2] - dx[b, j, :2]
+    dth_i, dth_j = dx[b, i, 2], dx[b, j, 2]
+    cij = (p[b, i, :2] - p[b, j, :2]).norm(dim=-1)
+    travel = dci.norm(dim=-1) * (1 + dth_j.abs()) + radius[i] * (dth_i - dth_j).abs() + dth_j.abs() * cij
+    gap = torch.cat([distance, distance])
+    frac = (options.ccd_safety * gap / travel.clamp_min(torch.finfo(p.dtype).tiny)).clamp(max=1.0)
+    return alpha.scatter_reduce(0, b, frac, reduce="amin")
+
+
+def _line_search(problem, pairs, p, dx, alpha, value, grad, running, options: NewtonOptions):
+    """Backtrack each running element until Ψ decreases (Armijo, c = 1e-4); return poses and success."""
+    slope = (grad * dx.reshape(grad.shape)).sum(-1)
+    pending = running.clone()
+    noise = 64 * torch.finfo(p.dtype).eps * value.abs()
+    for _ in range(options.max_line_search):
+        cand = p + alpha[:, None, None] * dx
+        trial = problem.evaluate(cand, pairs, order=0).value
+        ok = pending & torch.isfinite(trial) & (trial <= value + 1e-4 * alpha * slope + noise)
+        if not options.ccd and ok.any():
+            ok &= ~problem.overlapping(cand, pairs)
+        p = torch.where(ok[:, None, None], cand, p)
+        pending &= ~ok
+        if not pending.any():
+            break
+        alpha = torch.where(pending, 0.5 * alpha, alpha)
+    return p, running & ~pending

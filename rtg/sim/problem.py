@@ -1,0 +1,233 @@
+"""The incremental potential Ψ(p₁; p₀, p₋₁, c) of one time step, assembled from its terms.
+
+:class:`StepProblem` fixes everything a step holds constant (the previous poses, the control, the
+lagged friction data) and evaluates Ψ, ∇Ψ and ∇²Ψ (exact or PSD-projected) at candidate poses
+``p₁ (B, N, 3)``. Contacts are evaluated only on the pairs a broad phase marks active, so the cost
+follows the number of touching bodies, not the all-pairs count; :meth:`StepProblem.active_pairs`
+guarantees that a pair left out contributes exactly zero while every body moves less than half the
+margin (the Newton trust region).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+from rtg.sim.geometry import polygons_overlap, transform_points
+from rtg.sim.scene import SceneTensors
+from rtg.sim.terms.barrier import barrier
+from rtg.sim.terms.body import damping, external_force, inertia
+from rtg.sim.terms.contact import contact_stencils
+from rtg.sim.terms.kinematics import perp, rotate
+from rtg.sim.terms.two_point import friction_stencils, hinge_stencils
+
+__all__ = ["PhysicsParams", "ActivePairs", "Evaluation", "StepProblem", "edge_data"]
+
+
+@dataclass(frozen=True)
+class PhysicsParams:
+    """Physical constants of Ψ (see :class:`rtg.sim.Simulator` for their meaning)."""
+
+    dt: float
+    dynamic: bool
+    damping: float
+    barrier: str
+    contact_distance: float
+    contact_stiffness: float
+    friction_slip: float
+    force_bound: float
+    torque_bound: float
+    joint_stiffness: float
+
+
+class ActivePairs(NamedTuple):
+    """Ordered body pairs (vertices of ``i`` against body ``j``) in batch element ``b``.
+
+    The first half holds ``(i, j)`` of each active collision pair, the second half ``(j, i)``.
+    """
+
+    b: torch.Tensor
+    i: torch.Tensor
+    j: torch.Tensor
+    pair: torch.Tensor  # index into scene collision_pairs
+
+
+class Evaluation(NamedTuple):
+    value: torch.Tensor  # (B,)
+    grad: torch.Tensor | None  # (B, 3N)
+    hess: torch.Tensor | None  # (B, 3N, 3N)
+    pair_distance: torch.Tensor  # (P_active,) exact polygon distance of each active pair
+
+
+def edge_data(vertices: torch.Tensor):
+    """Edge starts, vectors, outward unit normals and validity of padded CCW polygons ``(N, V, 2)``."""
+    vec = vertices.roll(-1, -2) - vertices
+    length = vec.norm(dim=-1)
+    valid = length > 0
+    normal = torch.stack([vec[..., 1], -vec[..., 0]], -1) / length.clamp_min(torch.finfo(vec.dtype).tiny)[..., None]
+    return vertices, vec, normal, valid
+
+
+class StepProblem:
+    """Ψ for one time step of a batch of scenes, with everything but ``p₁`` held fixed.
+
+    Args:
+        scene: padded scene tensors.
+        params: physical constants.
+        p0, pm: ``(B, N, 3)`` poses at the current and the previous step.
+        control: ``(B, 3)`` raw pusher control.
+    """
+
+    def __init__(self, scene: SceneTensors, params: PhysicsParams, p0, pm, control):
+        self.scene, self.params = scene, params
+        self.p0, self.pm, self.control = p0, pm, control
+        self.batch, self.n_bodies = p0.shape[0], p0.shape[1]
+        self.edges = edge_data(scene.vertices)
+        self.s_hat = params.contact_distance**2
+        self._lag_friction()
+
+    # ----------------------------------------------------------------------------------------
+    def active_pairs(self, p: torch.Tensor, margin: float) -> ActivePairs:
+        """Collision pairs whose bounding circles are closer than ``d̂ + margin`` (all for ``log``)."""
+        cp = self.scene.collision_pairs
+        if self.params.barrier == "log":
+            mask = torch.ones(self.batch, cp.shape[0], dtype=torch.bool, device=p.device)
+        else:
+            ci, cj = p[:, cp[:, 0], :2], p[:, cp[:, 1], :2]
+            gap = (ci - cj).norm(dim=-1) - self.scene.radius[cp[:, 0]] - self.scene.radius[cp[:, 1]]
+            mask = gap < self.params.contact_distance + margin
+        b, k = mask.nonzero(as_tuple=True)
+        i, j = cp[k, 0], cp[k, 1]
+        return ActivePairs(torch.cat([b, b]), torch.cat([i, j]), torch.cat([j, i]), torch.cat([k, k]))
+
+    def evaluate(self, p: torch.Tensor, pairs: ActivePairs, order: int = 2, project: bool = True) -> Evaluation:
+        """Ψ at ``p (B, N, 3)`` (+inf where a vertex is inside a body) and its derivatives.
+
+        Args:
+            p: candidate poses.
+            pairs: from :meth:`active_pairs` (must cover every pair within d̂ at ``p``).
+            order: 0 value, 1 value and gradient, 2 value, gradient and Hessian.
+            project: PSD-project the Hessian (for Newton) instead of the exact one.
+        """
+        sc, prm = self.scene, self.params
+        B, N = self.batch, self.n_bodies
+        body_terms = [damping(p, self.p0, sc.mass, sc.moment, prm.dt, prm.damping, project)] if prm.damping > 0 else []
+        if prm.dynamic:
+            body_terms.append(inertia(p, self.p0, self.pm, sc.mass, sc.moment, prm.dt, project))
+        body_terms.append(external_force(p, self.control, prm.force_bound, prm.torque_bound))
+        value = sum(t[0] for t in body_terms)
+        grad = sum(t[1] for t in body_terms).reshape(B, 3 * N) if order >= 1 else None
+        hess = None
+        if order >= 2:
+            hess = torch.diag_embed(sum(t[2] for t in body_terms).reshape(B, 3 * N))
+
+        value, grad, hess, dist = self._add_contacts(p, pairs, value, grad, hess, order, project)
+        if self.fr_b.numel():
+            f = friction_stencils(
+                p[self.fr_b, self.fr_i], self.fr_vertex, p[self.fr_b, self.fr_j], self.fr_point,
+                self.fr_tangent, self.fr_force, self.fr_mu, prm.friction_slip, order, project,
+            )
+            value, grad, hess = self._scatter(value, grad, hess, f, self.fr_b, self.fr_i, self.fr_j)
+        if sc.joint_bodies.numel():
+            jb, (ja, jc) = self._joint_index()
+            hv, hg, hh, _ = hinge_stencils(
+                p[jb, ja], sc.joint_anchors[:, 0].repeat(B, 1), p[jb, jc], sc.joint_anchors[:, 1].repeat(B, 1),
+                prm.joint_stiffness, order, project,
+            )
+            value, grad, hess = self._scatter(value, grad, hess, (hv, hg, hh), jb, ja, jc)
+        return Evaluation(value, grad, hess, dist)
+
+    def overlapping(self, p: torch.Tensor, pairs: ActivePairs) -> torch.Tensor:
+        """``(B,)`` True where some active pair of polygons overlaps at ``p`` (separating axes)."""
+        hit = torch.zeros(self.batch, dtype=torch.bool, device=p.device)
+        half = pairs.b.shape[0] // 2
+        if half == 0:
+            return hit
+        b, i, j = pairs.b[:half], pairs.i[:half], pairs.j[:half]
+        sc = self.scene
+        wi = transform_points(sc.vertices[i], p[b, i])
+        wj = transform_points(sc.vertices[j], p[b, j])
+        pair_hit = polygons_overlap(wi, sc.vertex_mask[i], wj, sc.vertex_mask[j])
+        return hit.index_put((b,), pair_hit, accumulate=True)
+
+    def joint_residual(self, p: torch.Tensor) -> torch.Tensor:
+        """``(B, J)`` anchor separations of every hinge at poses ``p``."""
+        sc = self.scene
+        if not sc.joint_bodies.numel():
+            return p.new_zeros(p.shape[0], 0)
+        jb, (ja, jc) = self._joint_index(p.shape[0])
+        anchors = sc.joint_anchors.repeat(p.shape[0], 1, 1)
+        *_, res = hinge_stencils(p[jb, ja], anchors[:, 0], p[jb, jc], anchors[:, 1], 1.0, order=0)
+        return res.reshape(p.shape[0], -1)
+
+    # ----------------------------------------------------------------------------------------
+    def _joint_index(self, batch: int | None = None):
+        B = self.batch if batch is None else batch
+        jbodies = self.scene.joint_bodies
+        jb = torch.arange(B, device=jbodies.device).repeat_interleave(jbodies.shape[0])
+        return jb, jbodies.repeat(B, 1).unbind(-1)
+
+    def _contact_eval(self, p, pairs: ActivePairs, order: int, project: bool):
+        sc, prm = self.scene, self.params
+        start, vec, normal, valid = self.edges
+        j = pairs.j
+        return contact_stencils(
+            p[pairs.b, pairs.i], sc.vertices[pairs.i], sc.vertex_mask[pairs.i], p[pairs.b, j],
+            (start[j], vec[j], normal[j], valid[j]), prm.contact_stiffness, self.s_hat, prm.barrier, order, project,
+        )
+
+    def _add_contacts(self, p, pairs: ActivePairs, value, grad, hess, order, project):
+        if pairs.b.numel() == 0:
+            return value, grad, hess, p.new_zeros(0)
+        cv, cg, ch, cp = self._contact_eval(p, pairs, order, project)
+        masked = torch.where(self.scene.vertex_mask[pairs.i], cp.sq_dist, torch.inf)
+        d_ordered = masked.amin(-1).sqrt()
+        half = d_ordered.shape[0] // 2
+        dist = torch.minimum(d_ordered[:half], d_ordered[half:])
+        value, grad, hess = self._scatter(value, grad, hess, (cv, cg, ch), pairs.b, pairs.i, pairs.j)
+        return value, grad, hess, dist
+
+    def _scatter(self, value, grad, hess, terms, b, i, j):
+        """Add pair-stencil values ``(S,)``, gradients ``(S, 6)``, Hessians ``(S, 6, 6)`` into the scene."""
+        sv, sg, sh = terms
+        n3 = 3 * self.n_bodies
+        value = value.index_add(0, b, sv)
+        if grad is None:
+            return value, grad, hess
+        three = torch.arange(3, device=b.device)
+        dof = torch.cat([3 * i[:, None] + three, 3 * j[:, None] + three], 1)  # (S, 6)
+        grad = grad.reshape(-1).index_add(0, (b[:, None] * n3 + dof).reshape(-1), sg.reshape(-1)).reshape(grad.shape)
+        if hess is not None:
+            flat = b[:, None, None] * n3 * n3 + dof[:, :, None] * n3 + dof[:, None, :]
+            hess = hess.reshape(-1).index_add(0, flat.reshape(-1), sh.reshape(-1)).reshape(hess.shape)
+        return value, grad, hess
+
+    def _lag_friction(self) -> None:
+        """Normal forces, tangents and contact points at ``p₀`` of every vertex within d̂."""
+        sc, prm, p0 = self.scene, self.params, self.p0
+        empty_long = torch.zeros(0, dtype=torch.long, device=p0.device)
+        self.fr_b = self.fr_i = self.fr_j = empty_long
+        if self.params.friction_slip <= 0 or not (sc.pair_friction > 0).any():
+            return
+        pairs = self.active_pairs(p0, margin=0.0)
+        if pairs.b.numel() == 0:
+            return
+        _, _, _, cp = self._contact_eval(p0, pairs, order=0, project=True)
+        s = cp.sq_dist
+        touching = (s < self.s_hat) & sc.vertex_mask[pairs.i] & (sc.pair_friction[pairs.pair] > 0)[:, None]
+        k, v = touching.nonzero(as_tuple=True)
+        if k.numel() == 0:
+            return
+        s_k = s[k, v]
+        _, b1, _ = barrier(s_k, self.s_hat, prm.barrier)
+        d_k = s_k.sqrt()
+        normal_local = cp.diff[k, v] / d_k[:, None]
+        j = pairs.j[k]
+        self.fr_b, self.fr_i, self.fr_j = pairs.b[k], pairs.i[k], j
+        self.fr_vertex = sc.vertices[pairs.i[k], v]
+        self.fr_point = cp.point[k, v]
+        self.fr_tangent = rotate(p0[self.fr_b, j, 2], perp(normal_local))
+        self.fr_force = prm.contact_stiffness * (-b1) * 2 * d_k
+        self.fr_mu = sc.pair_friction[pairs.pair[k]]

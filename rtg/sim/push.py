@@ -1,0 +1,200 @@
+"""Push-action dynamics: where the pusher starts, and how it is driven (DESIGN.md §4).
+
+One function defines what a push does; the environments, forward replay and the benchmarks all
+call :func:`push`. A push places the pusher (body 0) collision-free behind the chosen object by
+the α rule of the paper (§5.1), then drives it along the push direction over ``substeps`` time
+steps. At sub-step k the pusher tracks the target ``start + (k / h) · stride · d`` through the
+bounded control: the raw control is chosen so that, unobstructed, the target is exactly the
+pusher's next pose (the force is the gradient of the pusher's own inertia and damping at the
+target), saturating at the force bound when obstructed. In quasi-static mode the bodies are at
+rest afterwards, so the returned state has zero velocities.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+
+from rtg.sim.geometry import polygons_overlap, transform_points
+from rtg.sim.simulator import Simulator
+from rtg.sim.terms.body import damping, inertia
+
+__all__ = ["PushResult", "push", "drive_pusher", "pusher_start", "tracking_control"]
+
+_MAX_RAW = 10.0  # |raw control| at saturation: tanh(10) = 1 - 4e-9
+
+
+class PushResult(NamedTuple):
+    """Outcome of a batch of pushes (leading dims flattened to B)."""
+
+    state: torch.Tensor  # (..., N, 6) state after the push
+    pusher_start: torch.Tensor  # (..., 2) where the pusher was placed
+    valid: torch.Tensor  # (...,) False where the pusher start overlapped a body (state unchanged)
+    newton_iterations: torch.Tensor  # (...,) Newton iterations summed over the sub-steps
+    converged: torch.Tensor  # (...,) every sub-step converged
+
+
+def push(
+    sim: Simulator,
+    state: torch.Tensor,
+    body: torch.Tensor,
+    angle: torch.Tensor,
+    stride: float = 2.0,
+    substeps: int = 10,
+    clearance: float | None = None,
+) -> PushResult:
+    """Push ``body`` (index >= 1) along ``angle`` by ``stride``: the discrete push action.
+
+    Args:
+        sim: the simulator (body 0 of its scene is the pusher).
+        state: ``(..., N, 6)`` states.
+        body: ``(...)`` long indices of the bodies to push (1..N-1).
+        angle: ``(...)`` push directions in radians.
+        stride: pusher travel (> 0).
+        substeps: time steps per push, h (>= 1).
+        clearance: gap kept between the placed pusher and every body (default: the contact
+            distance d̂, so the push starts with no contact force).
+
+    Example:
+        >>> import math, torch
+        >>> from rtg.sim import Scene, Simulator, regular_polygon, rectangle
+        >>> sim = Simulator(Scene([regular_polygon(12, 0.2, density=50.0), rectangle(1.0, 1.0)]))
+        >>> s = torch.zeros(2, 6, dtype=torch.float64)
+        >>> out = push(sim, s, torch.tensor(1), torch.tensor(0.0))
+        >>> 1.5 < float(out.state[1, 0]) < 2.0     # the box moved about stride minus the approach
+        True
+    """
+    state = torch.as_tensor(state)
+    lead = state.shape[:-2]
+    body = torch.as_tensor(body, device=state.device).expand(lead)
+    angle = torch.as_tensor(angle, dtype=state.dtype, device=state.device).expand(lead)
+    n = sim.num_bodies
+    if ((body < 1) | (body >= n)).any():
+        raise ValueError(f"body must be in 1..{n - 1} (body 0 is the pusher), got {body.unique().tolist()}")
+    direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    start = pusher_start(sim, state, body, direction, clearance)
+    return drive_pusher(sim, state, start, stride * direction, substeps)
+
+
+def pusher_start(
+    sim: Simulator, state: torch.Tensor, body: torch.Tensor, direction: torch.Tensor, clearance: float | None = None
+) -> torch.Tensor:
+    """The α rule: ``x_body + α d`` with α the largest negative value at which the pusher is clear.
+
+    Exact: for each other body the α at which the (translated) pusher comes within ``clearance``
+    is an interval, found by the separating-axis theorem on both polygons' edge normals; starting at
+    α = 0 we step to the lower end of any interval that contains α until none does.
+
+    Returns:
+        ``(..., 2)`` pusher start positions (pusher orientation 0).
+    """
+    clearance = sim.params.contact_distance if clearance is None else float(clearance)
+    lead = state.shape[:-2]
+    st = sim.tensors
+    s = state.reshape(-1, sim.num_bodies, 6).to(sim.dtype)
+    d = direction.reshape(-1, 2).to(sim.dtype)
+    b = body.reshape(-1)
+    origin = s[torch.arange(s.shape[0]), b, :2]  # (B, 2)
+    pusher = st.vertices[0][st.vertex_mask[0]]  # (Vp, 2), orientation 0
+    others = transform_points(st.vertices[1:], s[:, 1:, :3])  # (B, K, V, 2)
+    mask = st.vertex_mask[1:]  # (K, V)
+    axes = torch.cat([_unit_normals(pusher).expand(*others.shape[:2], -1, -1), _masked_normals(others, mask)], -2)
+    proj_p = torch.einsum("vd,bkad->bkav", pusher, axes)
+    proj_o = torch.einsum("bkvd,bkad->bkav", others, axes)
+    big = torch.finfo(s.dtype).max
+    m = mask[None, :, None, :]
+    o_min = torch.where(m, proj_o, big).amin(-1) - clearance
+    o_max = torch.where(m, proj_o, -big).amax(-1) + clearance
+    base = torch.einsum("bd,bkad->bka", origin, axes)
+    dn = torch.einsum("bd,bkad->bka", d, axes)
+    lo_num, hi_num = o_min - proj_p.amax(-1) - base, o_max - proj_p.amin(-1) - base
+    safe = torch.where(dn.abs() > 1e-12, dn, torch.ones_like(dn))
+    a1, a2 = lo_num / safe, hi_num / safe
+    parallel_overlap = (lo_num < 0) & (hi_num > 0)
+    inf = torch.full_like(a1, torch.inf)
+    lo = torch.where(dn.abs() > 1e-12, torch.minimum(a1, a2), torch.where(parallel_overlap, -inf, inf))
+    hi = torch.where(dn.abs() > 1e-12, torch.maximum(a1, a2), torch.where(parallel_overlap, inf, -inf))
+    lo, hi = lo.amax(-1), hi.amin(-1)  # (B, K): α interval where the pusher is within clearance
+    alpha = torch.zeros(s.shape[0], dtype=s.dtype, device=s.device)
+    for _ in range(lo.shape[1] + 1):
+        inside = (lo < alpha[:, None]) & (alpha[:, None] < hi)
+        if not inside.any():
+            break
+        alpha = torch.where(inside.any(-1), torch.where(inside, lo, torch.inf).amin(-1), alpha)
+    return (origin + alpha[:, None] * d).reshape(*lead, 2)
+
+
+def tracking_control(sim: Simulator, state: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Raw control ``(B, 3)`` that makes ``target (B, 3)`` the unobstructed next pusher pose.
+
+    The force is ``∇`` of the pusher's own damping (and, in dynamic mode, inertia) at the target,
+    inverted through the tanh bound and saturated at the bound.
+    """
+    prm, st = sim.params, sim.tensors
+    p0 = state[:, :1, :3]
+    pm = p0 - prm.dt * state[:, :1, 3:]
+    tgt = target[:, None, :]
+    force = damping(tgt, p0, st.mass[:1], st.moment[:1], prm.dt, prm.damping)[1]
+    if prm.dynamic:
+        force = force + inertia(tgt, p0, pm, st.mass[:1], st.moment[:1], prm.dt)[1]
+    bound = force.new_tensor([prm.force_bound, prm.force_bound, prm.torque_bound])
+    limit = math.tanh(_MAX_RAW)
+    return torch.atanh((force[:, 0] / bound).clamp(-limit, limit))
+
+
+def drive_pusher(
+    sim: Simulator, state: torch.Tensor, start: torch.Tensor, displacement: torch.Tensor, substeps: int = 10
+) -> PushResult:
+    """Place the pusher at ``start (..., 2)`` and drive it by ``displacement (..., 2)``.
+
+    The continuous action (x, y, Δx, Δy) of the TD3 variant is exactly this call. Where the start
+    overlaps a body the push is invalid and the state is returned unchanged.
+    """
+    if int(substeps) != substeps or substeps < 1:
+        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+    state = torch.as_tensor(state).to(sim.device, sim.dtype)
+    lead = state.shape[:-2]
+    n = sim.num_bodies
+    s = state.reshape(-1, n, 6).clone()
+    start = start.reshape(-1, 2).to(s)
+    disp = displacement.reshape(-1, 2).to(s)
+    s[:, 0, :2], s[:, 0, 2:] = start, 0.0
+    valid = ~_pusher_overlaps(sim, s)
+    s = torch.where(valid[:, None, None], s, state.reshape(-1, n, 6))
+    iterations = torch.zeros(s.shape[0], dtype=torch.long, device=s.device)
+    converged = torch.ones(s.shape[0], dtype=torch.bool, device=s.device)
+    zeros = torch.zeros_like(start[:, :1])
+    for k in range(1, substeps + 1):
+        target = torch.cat([start + (k / substeps) * disp, zeros], -1)
+        control = torch.where(valid[:, None], tracking_control(sim, s, target), torch.zeros_like(target))
+        s, info = sim.step(s, control, return_info=True)
+        iterations += info.iterations
+        converged &= info.converged
+    if sim.mode == "quasi_static":
+        s = torch.cat([s[..., :3], torch.zeros_like(s[..., 3:])], -1)
+    return PushResult(s.reshape(*lead, n, 6), start.reshape(*lead, 2), valid.reshape(lead),
+                      iterations.reshape(lead), converged.reshape(lead))
+
+
+def _pusher_overlaps(sim: Simulator, s: torch.Tensor) -> torch.Tensor:
+    st = sim.tensors
+    world = sim.world_vertices(s)  # (B, N, V, 2)
+    hit = polygons_overlap(world[:, :1].expand_as(world[:, 1:]), st.vertex_mask[0], world[:, 1:], st.vertex_mask[1:])
+    return hit.any(-1)
+
+
+def _unit_normals(v: torch.Tensor) -> torch.Tensor:
+    e = v.roll(-1, -2) - v
+    nrm = torch.stack([e[..., 1], -e[..., 0]], -1)
+    return nrm / nrm.norm(dim=-1, keepdim=True)
+
+
+def _masked_normals(v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Unit normals of padded polygons; padding edges get a copy of a real normal (harmless)."""
+    e = v.roll(-1, -2) - v
+    nrm = torch.stack([e[..., 1], -e[..., 0]], -1)
+    length = nrm.norm(dim=-1, keepdim=True)
+    first = nrm[..., :1, :] / length[..., :1, :]
+    return torch.where(length > 0, nrm / length.clamp_min(torch.finfo(v.dtype).tiny), first)

@@ -1,0 +1,119 @@
+"""Normal contact: a barrier on the distance from each vertex of body i to convex body j.
+
+For a vertex ``v`` of body i, ``q`` is its position in the frame of body j and
+``s = dist(q, body j)²`` the exact squared point-to-polygon distance (minimum over edge segments;
+the distance to a convex set is C¹ outside it). The stencil energy is ``κ b(s)`` with ``b`` from
+:mod:`rtg.sim.terms.barrier`. In q-space ``∇s = 2 (q - q*)`` and ``∇²s`` is ``2 n nᵀ`` on an edge
+and ``2 I`` at a corner, so the stencil's value, gradient and Hessian are closed forms; its
+PSD projection keeps the curvature along ``u = (q - q*) / |q - q*|`` only, ``max(0, 4 s b'' + 2 b')``,
+and drops the rigid-map curvature (a Gauss-Newton projection, PSD by construction).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from rtg.sim.terms.barrier import barrier
+from rtg.sim.terms.kinematics import relative_position
+
+__all__ = ["ClosestPoints", "closest_points", "contact_stencils"]
+
+
+class ClosestPoints(NamedTuple):
+    diff: torch.Tensor  # (..., 2) q - q*, in the frame of body j
+    sq_dist: torch.Tensor  # (...,) |q - q*|²
+    on_edge: torch.Tensor  # (...,) bool: q* lies inside an edge (else at a corner)
+    normal: torch.Tensor  # (..., 2) outward unit normal of that edge
+    inside: torch.Tensor  # (...,) bool: q is inside body j
+    point: torch.Tensor  # (..., 2) q*, the closest point on body j, in its frame
+
+
+def closest_points(
+    q: torch.Tensor,
+    edge_start: torch.Tensor,
+    edge_vec: torch.Tensor,
+    edge_normal: torch.Tensor,
+    edge_valid: torch.Tensor,
+) -> ClosestPoints:
+    """Closest points from points ``q (..., V, 2)`` to convex polygons with edges ``(..., E, 2)``.
+
+    Degenerate (padding) edges, marked False in ``edge_valid``, are zero-length segments at a real
+    vertex, so they never change the minimum; they are excluded from the inside test.
+    """
+    rel = q[..., :, None, :] - edge_start[..., None, :, :]  # (..., V, E, 2)
+    len2 = (edge_vec * edge_vec).sum(-1).clamp_min(torch.finfo(q.dtype).tiny)[..., None, :]
+    t = ((rel * edge_vec[..., None, :, :]).sum(-1) / len2).clamp(0, 1)
+    d = rel - t[..., None] * edge_vec[..., None, :, :]
+    s = (d * d).sum(-1)
+    s_min, k = s.min(-1)
+    gather = lambda x: torch.gather(x, -2, k[..., None, None].expand(*k.shape, 1, 2)).squeeze(-2)  # noqa: E731
+    diff = gather(d)
+    t_k = torch.gather(t, -1, k[..., None]).squeeze(-1)
+    normal = torch.gather(edge_normal, -2, k[..., None].expand(*k.shape, 2))
+    on_edge = (t_k > 0) & (t_k < 1)
+    height = (rel * edge_normal[..., None, :, :]).sum(-1)
+    height = torch.where(edge_valid[..., None, :], height, torch.full_like(height, -torch.inf))
+    inside = height.amax(-1) < 0
+    return ClosestPoints(diff, s_min, on_edge, normal, inside, q - diff)
+
+
+def contact_stencils(
+    pose_i: torch.Tensor,
+    verts_i: torch.Tensor,
+    vmask_i: torch.Tensor,
+    pose_j: torch.Tensor,
+    edges_j: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    kappa: float,
+    s_hat: float,
+    kind: str = "ipc",
+    order: int = 2,
+    project: bool = True,
+):
+    """Barrier energy of the vertices of body i against body j, for P ordered pairs at once.
+
+    Args:
+        pose_i, pose_j: ``(P, 3)`` poses.
+        verts_i: ``(P, V, 2)`` body-frame vertices of body i; ``vmask_i (P, V)`` marks real ones.
+        edges_j: ``(start, vec, normal, valid)`` of body j, each ``(P, E, ...)``, body frame.
+        kappa: barrier stiffness κ.
+        s_hat: squared activation distance d̂².
+        kind: barrier kind (``"ipc"`` or ``"log"``).
+        order: 0 for the value only, 1 adds the gradient, 2 adds the Hessian.
+        project: PSD-project the Hessian (see module docstring) instead of the exact one.
+
+    Returns:
+        ``(value (P,), grad (P, 6) | None, hess (P, 6, 6) | None, closest)``; the value is +inf
+        for a pair with a vertex inside body j. ``closest`` holds the per-vertex closest points.
+    """
+    v = verts_i
+    pi = pose_i[:, None, :].expand(*v.shape[:-1], 3)
+    pj = pose_j[:, None, :].expand(*v.shape[:-1], 3)
+    q, jac, curvature = relative_position(pi, v, pj)
+    cp = closest_points(q, *edges_j)
+    s = cp.sq_dist.clamp_min(torch.finfo(q.dtype).tiny)
+    b, b1, b2 = barrier(s, s_hat, kind)
+    w = vmask_i.to(q.dtype)
+    value = (kappa * b * w).sum(-1)
+    value = torch.where((cp.inside & vmask_i).any(-1), torch.full_like(value, torch.inf), value)
+    if order == 0:
+        return value, None, None, cp
+    g_q = (2 * kappa * b1 * w)[..., None] * cp.diff  # (P, V, 2)
+    grad = (jac.transpose(-1, -2) @ g_q[..., None]).squeeze(-1).sum(-2)
+    if order == 1:
+        return value, grad, None, cp
+    if project:
+        curv = (kappa * w * (4 * s * b2 + 2 * b1)).clamp_min(0)
+        u = cp.diff / s.sqrt()[..., None]
+        h_q = curv[..., None, None] * u[..., :, None] * u[..., None, :]
+        hess = (jac.transpose(-1, -2) @ h_q @ jac).sum(-3)
+        return value, grad, hess, cp
+    eye = torch.eye(2, dtype=q.dtype, device=q.device)
+    n = cp.normal
+    h_s = torch.where(cp.on_edge[..., None, None], 2 * n[..., :, None] * n[..., None, :], 2 * eye)
+    h_q = (kappa * w)[..., None, None] * (
+        4 * b2[..., None, None] * cp.diff[..., :, None] * cp.diff[..., None, :] + b1[..., None, None] * h_s
+    )
+    hess = (jac.transpose(-1, -2) @ h_q @ jac + curvature(g_q)).sum(-3)
+    return value, grad, hess, cp

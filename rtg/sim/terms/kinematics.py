@@ -1,0 +1,86 @@
+"""Derivatives of body-attached points with respect to the 6 pose dofs of a body pair.
+
+A pair stencil orders its dofs as ``(x_i, y_i, θ_i, x_j, y_j, θ_j)``. Two maps are used:
+
+- the *world offset* ``r = X(a, p_i) - X(b, p_j)`` between a point ``a`` fixed in body i and a
+  point ``b`` fixed in body j (hinges, friction slip), with ``X(x, p) = R(θ) x + c``;
+- the *relative position* ``q = R(θ_j)ᵀ (X(v, p_i) - c_j)`` of a vertex ``v`` of body i in the
+  frame of body j (contact).
+
+Each returns the Jacobian ``(..., 2, 6)`` and the curvature contraction ``Σ_k g_k ∂²x_k / ∂p²``
+``(..., 6, 6)`` for a given covector ``g (..., 2)``, which together give exact Hessians by the chain
+rule: ``∇²φ(x(p)) = Jᵀ ∇²φ J + Σ_k (∇φ)_k ∇²x_k``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["perp", "rotate", "world_offset", "relative_position"]
+
+
+def perp(v: torch.Tensor) -> torch.Tensor:
+    """``J v`` with ``J`` the 90° rotation [[0, -1], [1, 0]]."""
+    return torch.stack([-v[..., 1], v[..., 0]], -1)
+
+
+def rotate(theta: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``R(θ) v`` for angles ``(...)`` and vectors ``(..., 2)``."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    return torch.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def world_offset(pose_i: torch.Tensor, a: torch.Tensor, pose_j: torch.Tensor, b: torch.Tensor):
+    """``r = X(a, p_i) - X(b, p_j)``, its Jacobian and its curvature contraction.
+
+    Args:
+        pose_i, pose_j: ``(..., 3)`` poses.
+        a, b: ``(..., 2)`` body-frame points of body i and body j.
+
+    Returns:
+        ``(r (..., 2), jac (..., 2, 6), curvature)`` where ``curvature(g)`` maps ``(..., 2)`` to
+        ``(..., 6, 6)``.
+    """
+    ra, rb = rotate(pose_i[..., 2], a), rotate(pose_j[..., 2], b)
+    r = ra + pose_i[..., :2] - rb - pose_j[..., :2]
+    eye = torch.eye(2, dtype=r.dtype, device=r.device).expand(*r.shape[:-1], 2, 2)
+    jac = torch.cat([eye, perp(ra)[..., None], -eye, -perp(rb)[..., None]], -1)
+
+    def curvature(g: torch.Tensor) -> torch.Tensor:
+        out = g.new_zeros(*g.shape[:-1], 6, 6)
+        out[..., 2, 2] = -(g * ra).sum(-1)
+        out[..., 5, 5] = (g * rb).sum(-1)
+        return out
+
+    return r, jac, curvature
+
+
+def relative_position(pose_i: torch.Tensor, v: torch.Tensor, pose_j: torch.Tensor):
+    """``q = R(θ_j)ᵀ (R(θ_i) v + c_i - c_j)``, its Jacobian and its curvature contraction.
+
+    Args:
+        pose_i, pose_j: ``(..., 3)`` poses.
+        v: ``(..., 2)`` body-frame vertex of body i.
+    """
+    rv = rotate(pose_i[..., 2] - pose_j[..., 2], v)  # R_ij v
+    q = rv + rotate(-pose_j[..., 2], pose_i[..., :2] - pose_j[..., :2])
+    c, s = torch.cos(pose_j[..., 2]), torch.sin(pose_j[..., 2])
+    rjt = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # R_jᵀ
+    jac = torch.cat([rjt, perp(rv)[..., None], -rjt, -perp(q)[..., None]], -1)
+    jrjt = torch.stack([-rjt[..., 1, :], rjt[..., 0, :]], -2)  # J R_jᵀ
+
+    def curvature(g: torch.Tensor) -> torch.Tensor:
+        out = g.new_zeros(*g.shape[:-1], 6, 6)
+        grv, gq = (g * rv).sum(-1), (g * q).sum(-1)
+        out[..., 2, 2] = -grv
+        out[..., 2, 5] = grv
+        out[..., 5, 2] = grv
+        out[..., 5, 5] = -gq
+        gj = (g[..., :, None] * jrjt).sum(-2)  # gᵀ J R_jᵀ, shape (..., 2)
+        out[..., 0:2, 5] = -gj
+        out[..., 5, 0:2] = -gj
+        out[..., 3:5, 5] = gj
+        out[..., 5, 3:5] = gj
+        return out
+
+    return q, jac, curvature
