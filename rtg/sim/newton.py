@@ -17,7 +17,9 @@ import torch
 
 from rtg.sim.problem import ActivePairs, StepProblem
 
-__all__ = ["NewtonOptions", "NewtonInfo", "newton_solve"]
+_HALVINGS_PER_BATCH = 8
+
+__all__ = ["NewtonOptions", "NewtonInfo", "newton_solve", "feasible_start"]
 
 
 @dataclass(frozen=True)
@@ -31,10 +33,10 @@ class NewtonOptions:
         max_step: trust region on each body's translation per iteration; the broad phase keeps
             pairs within ``2 * max_step`` of contact.
         max_rotation: trust region on each body's rotation per iteration (radians).
-        hessian: ``"exact"``: the exact Hessian of Ψ, replaced by its eigenvalue-clamped PSD
-            projection where it is not positive definite (quadratic convergence); or
-            ``"gauss_newton"``: every contact, friction and hinge stencil projected to PSD by
-            dropping its rigid-map curvature (always PSD, but only linearly convergent).
+        hessian: ``"projected"``: each contact, friction and hinge stencil Hessian projected to
+            PSD (IPC's choice; with damping or inertia the sum is positive definite); or
+            ``"exact"``: the exact Hessian of Ψ, replaced by its eigenvalue-clamped projection
+            only where it is not positive definite.
         ccd: bound every step by conservative advancement (no vertex can reach another body along
             the interpolated poses; rigorous, but slow in sliding contact) instead of rejecting
             steps whose end poses overlap (exact separating-axis test plus vertex-inside test).
@@ -58,8 +60,8 @@ class NewtonOptions:
         for name in ("tolerance", "max_step", "max_rotation"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.hessian not in ("exact", "gauss_newton"):
-            raise ValueError(f"hessian must be 'exact' or 'gauss_newton', got {self.hessian!r}")
+        if self.hessian not in ("projected", "exact"):
+            raise ValueError(f"hessian must be 'projected' or 'exact', got {self.hessian!r}")
         if not 0 < self.ccd_safety < 1:
             raise ValueError(f"ccd_safety must be in (0, 1), got {self.ccd_safety}")
 
@@ -83,36 +85,65 @@ def newton_solve(problem: StepProblem, p_init: torch.Tensor, options: NewtonOpti
     B = p.shape[0]
     radius = problem.scene.radius
     tol = options.tolerance if p.dtype == torch.float64 else max(options.tolerance, 1e-5)
-    margin = 2 * options.max_step
     iterations = torch.zeros(B, dtype=torch.long, device=p.device)
     converged = torch.zeros(B, dtype=torch.bool, device=p.device)
-    running = torch.ones(B, dtype=torch.bool, device=p.device)
+    idx = torch.arange(B, device=p.device)  # the elements still iterating
+    sub = problem
     for _ in range(options.max_iterations):
-        pairs = problem.active_pairs(p, margin)
-        ev = problem.evaluate(p, pairs, order=2, project=options.hessian == "gauss_newton")
-        dx = _newton_direction(ev.hess, ev.grad).reshape(p.shape)
+        q = p[idx]
+        ev = sub.evaluate(q, sub.active_pairs(q, 0.0), order=2, project=options.hessian == "projected")
+        dx = _newton_direction(ev.hess, ev.grad).reshape(q.shape)
         disp = (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)
-        newly = running & (disp <= tol)
-        converged |= newly
-        running &= ~newly
-        if not running.any():
-            break
+        running = disp > tol
+        converged[idx[~running]] = True
         dx = torch.where(running[:, None, None], dx, torch.zeros_like(dx))
         alpha = _trust_region(dx, options)
+        reach = alpha * dx[..., :2].norm(dim=-1).amax(-1)  # farthest any body can move this step
+        pairs = sub.active_pairs(q, 2 * reach)
         if options.ccd:
-            alpha = alpha * _conservative_advancement(p, dx, pairs, ev.pair_distance, radius, options)
-        p, accepted = _line_search(problem, pairs, p, dx, alpha, ev.value, ev.grad, running, options)
-        iterations += running.long()
-        running &= accepted
-    grad = problem.evaluate(p, problem.active_pairs(p, margin), order=1).grad
+            alpha = alpha * _conservative_advancement(q, dx, pairs, sub.pair_distance(q, pairs), radius, options)
+        q, accepted = _line_search(sub, pairs, q, dx, alpha, ev.value, ev.grad, running, 2 * reach, options)
+        p[idx] = q
+        iterations[idx] += running.long()
+        keep = running & accepted
+        if not keep.any():
+            break
+        if not keep.all():
+            idx, sub = idx[keep], sub.select(keep.nonzero(as_tuple=True)[0])
+    grad = problem.evaluate(p, problem.active_pairs(p, 0.0), order=1).grad
     return p, NewtonInfo(iterations, grad.abs().amax(-1), converged)
+
+
+def feasible_start(problem: StepProblem, p0: torch.Tensor, guess: torch.Tensor, tries: int = 4) -> torch.Tensor:
+    """The point nearest ``guess`` on the segment from the feasible ``p0`` that is still feasible.
+
+    Tries ``p0 + t (guess - p0)`` for ``t = 1, 1/2, 1/4, ...`` (``tries`` values, then 0), accepting
+    the first with a finite Ψ and no overlapping pair. Used to warm-start Newton from a predictor
+    (``2 p₀ - p₋₁``: constant velocity) without ever starting from an infeasible point.
+    """
+    step = guess - p0
+    reach = step[..., :2].norm(dim=-1).amax(-1)
+    pairs = problem.active_pairs(p0, 2 * reach)
+    out = p0.clone()
+    pending = reach > 0
+    t = torch.ones_like(reach)
+    for _ in range(tries):
+        if not pending.any():
+            break
+        cand = p0 + t[:, None, None] * step
+        ok = pending & torch.isfinite(problem.evaluate(cand, pairs, order=0).value) & ~problem.overlapping(cand, pairs)
+        out = torch.where(ok[:, None, None], cand, out)
+        pending &= ~ok
+        t = 0.5 * t
+    return out
 
 
 def _newton_direction(hess: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
     """Solve ``H dx = -g``; where ``H`` is not positive definite, use its PSD projection.
 
-    The projection clamps the eigenvalues of the whole step Hessian at ``1e-8`` of its mean
-    diagonal (an eigendecomposition only for the elements whose Cholesky factorisation failed).
+    The projection replaces the eigenvalues of the whole step Hessian by their absolute values
+    (floored at ``1e-8`` of the mean diagonal), so negative-curvature directions get a descent
+    step of sensible length; only the elements whose Cholesky factorisation failed pay for it.
     """
     scale = hess.diagonal(dim1=-2, dim2=-1).abs().mean(-1)
     eye = torch.eye(hess.shape[-1], dtype=hess.dtype, device=hess.device)
@@ -122,7 +153,7 @@ def _newton_direction(hess: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
     bad = (info > 0) | ~torch.isfinite(dx).all(-1)
     if bad.any():
         evals, evecs = torch.linalg.eigh(hess[bad])
-        evals = torch.maximum(evals, floor[bad, None])
+        evals = torch.maximum(evals.abs(), floor[bad, None])
         proj = (evecs.transpose(-1, -2) @ -grad[bad][..., None]).squeeze(-1) / evals
         dx[bad] = (evecs @ proj[..., None]).squeeze(-1)
     return dx
@@ -157,20 +188,46 @@ def _conservative_advancement(p, dx, pairs: ActivePairs, distance, radius, optio
     return alpha.scatter_reduce(0, b, frac, reduce="amin")
 
 
-def _line_search(problem, pairs, p, dx, alpha, value, grad, running, options: NewtonOptions):
-    """Backtrack each running element until Ψ decreases (Armijo, c = 1e-4); return poses and success."""
+def _line_search(problem, pairs, p, dx, alpha, value, grad, running, margin, options: NewtonOptions):
+    """Backtracking on Ψ (Armijo, c = 1e-4) and feasibility; returns poses and success flags.
+
+    The full step is tried for the whole batch; the elements that reject it try the next
+    halvings several at a time in one batched evaluation, so a line search rarely costs more than
+    two evaluations of Ψ.
+    """
     slope = (grad * dx.reshape(grad.shape)).sum(-1)
-    pending = running.clone()
     noise = 64 * torch.finfo(p.dtype).eps * value.abs()
-    for _ in range(options.max_line_search):
-        cand = p + alpha[:, None, None] * dx
-        trial = problem.evaluate(cand, pairs, order=0).value
-        ok = pending & torch.isfinite(trial) & (trial <= value + 1e-4 * alpha * slope + noise)
+
+    def acceptable(prob, prs, cand, a, v, sl, nz):
+        trial = prob.evaluate(cand, prs, order=0).value
+        ok = torch.isfinite(trial) & (trial <= v + 1e-4 * a * sl + nz)
         if not options.ccd and ok.any():
-            ok &= ~problem.overlapping(cand, pairs)
-        p = torch.where(ok[:, None, None], cand, p)
-        pending &= ~ok
-        if not pending.any():
-            break
-        alpha = torch.where(pending, 0.5 * alpha, alpha)
-    return p, running & ~pending
+            ok &= ~prob.overlapping(cand, prs)
+        return ok
+
+    cand = p + alpha[:, None, None] * dx
+    ok = running & acceptable(problem, pairs, cand, alpha, value, slope, noise)
+    p = torch.where(ok[:, None, None], cand, p)
+    pending = running & ~ok
+    if not pending.any():
+        return p, running
+    accepted = running & ~pending
+    tried = 0
+    while pending.any() and tried < options.max_line_search:
+        idx = pending.nonzero(as_tuple=True)[0]
+        k = min(_HALVINGS_PER_BATCH, options.max_line_search - tried)
+        rep = idx.repeat(k)  # halving h of element idx[m] sits at h * len(idx) + m
+        halvings = torch.arange(tried + 1, tried + k + 1, dtype=p.dtype, device=p.device)
+        a = alpha[rep] * (0.5**halvings).repeat_interleave(idx.numel())
+        sub = problem.select(rep)
+        cand = p[rep] + a[:, None, None] * dx[rep]
+        ok_k = acceptable(sub, sub.active_pairs(p[rep], margin[rep]), cand, a, value[rep], slope[rep], noise[rep])
+        ok_k = ok_k.reshape(k, idx.numel())
+        found = ok_k.any(0)
+        first = ok_k.float().argmax(0)  # the largest acceptable step
+        chosen = cand.reshape(k, idx.numel(), *p.shape[1:])[first, torch.arange(idx.numel(), device=p.device)]
+        p[idx] = torch.where(found[:, None, None], chosen, p[idx])
+        accepted[idx] = found
+        pending[idx] = ~found
+        tried += k
+    return p, accepted

@@ -23,7 +23,7 @@ from rtg.sim.terms.contact import contact_stencils
 from rtg.sim.terms.kinematics import perp, rotate
 from rtg.sim.terms.two_point import friction_stencils, hinge_stencils
 
-__all__ = ["PhysicsParams", "ActivePairs", "Evaluation", "StepProblem", "edge_data"]
+__all__ = ["PhysicsParams", "ActivePairs", "FrictionStencils", "Evaluation", "StepProblem", "edge_data"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,19 @@ class ActivePairs(NamedTuple):
     pair: torch.Tensor  # index into scene collision_pairs
 
 
+class FrictionStencils(NamedTuple):
+    """Lagged friction data of every vertex within d̂ of a body at the start of the step."""
+
+    b: torch.Tensor
+    i: torch.Tensor
+    j: torch.Tensor
+    vertex: torch.Tensor  # (F, 2) vertex of body i, its frame
+    point: torch.Tensor  # (F, 2) contact point on body j, its frame
+    tangent: torch.Tensor  # (F, 2) world tangent
+    force: torch.Tensor  # (F,) normal force λ
+    mu: torch.Tensor  # (F,) friction coefficient
+
+
 class Evaluation(NamedTuple):
     value: torch.Tensor  # (B,)
     grad: torch.Tensor | None  # (B, 3N)
@@ -80,23 +93,36 @@ class StepProblem:
         control: ``(B, 3)`` raw pusher control.
     """
 
-    def __init__(self, scene: SceneTensors, params: PhysicsParams, p0, pm, control):
+    def __init__(self, scene: SceneTensors, params: PhysicsParams, p0, pm, control,
+                 friction: FrictionStencils | None = None):
         self.scene, self.params = scene, params
         self.p0, self.pm, self.control = p0, pm, control
         self.batch, self.n_bodies = p0.shape[0], p0.shape[1]
         self.edges = edge_data(scene.vertices)
         self.s_hat = params.contact_distance**2
-        self._lag_friction()
+        self.friction = self._lag_friction() if friction is None else friction
+
+    def select(self, index: torch.Tensor) -> "StepProblem":
+        """The problem of the batch elements ``index`` (a LongTensor; repeats allowed)."""
+        fr = self.friction
+        e, f = (fr.b[None, :] == index[:, None]).nonzero(as_tuple=True)
+        fr = FrictionStencils(e, *(t[f] for t in fr[1:]))
+        return StepProblem(self.scene, self.params, self.p0[index], self.pm[index], self.control[index], fr)
 
     # ----------------------------------------------------------------------------------------
-    def active_pairs(self, p: torch.Tensor, margin: float) -> ActivePairs:
-        """Collision pairs whose bounding circles are closer than ``d̂ + margin`` (all for ``log``)."""
+    def active_pairs(self, p: torch.Tensor, margin: float | torch.Tensor) -> ActivePairs:
+        """Collision pairs whose bounding circles are closer than ``d̂ + margin`` (all for ``log``).
+
+        ``margin`` is a number or a per-element ``(B,)`` tensor.
+        """
         cp = self.scene.collision_pairs
         if self.params.barrier == "log":
             mask = torch.ones(self.batch, cp.shape[0], dtype=torch.bool, device=p.device)
         else:
             ci, cj = p[:, cp[:, 0], :2], p[:, cp[:, 1], :2]
             gap = (ci - cj).norm(dim=-1) - self.scene.radius[cp[:, 0]] - self.scene.radius[cp[:, 1]]
+            if isinstance(margin, torch.Tensor):
+                margin = margin[:, None]
             mask = gap < self.params.contact_distance + margin
         b, k = mask.nonzero(as_tuple=True)
         i, j = cp[k, 0], cp[k, 1]
@@ -124,12 +150,13 @@ class StepProblem:
             hess = torch.diag_embed(sum(t[2] for t in body_terms).reshape(B, 3 * N))
 
         value, grad, hess, dist = self._add_contacts(p, pairs, value, grad, hess, order, project)
-        if self.fr_b.numel():
+        fr = self.friction
+        if fr.b.numel():
             f = friction_stencils(
-                p[self.fr_b, self.fr_i], self.fr_vertex, p[self.fr_b, self.fr_j], self.fr_point,
-                self.fr_tangent, self.fr_force, self.fr_mu, prm.friction_slip, order, project,
+                p[fr.b, fr.i], fr.vertex, p[fr.b, fr.j], fr.point, fr.tangent, fr.force, fr.mu,
+                prm.friction_slip, order, project,
             )
-            value, grad, hess = self._scatter(value, grad, hess, f, self.fr_b, self.fr_i, self.fr_j)
+            value, grad, hess = self._scatter(value, grad, hess, f, fr.b, fr.i, fr.j)
         if sc.joint_bodies.numel():
             jb, (ja, jc) = self._joint_index()
             hv, hg, hh, _ = hinge_stencils(
@@ -138,6 +165,10 @@ class StepProblem:
             )
             value, grad, hess = self._scatter(value, grad, hess, (hv, hg, hh), jb, ja, jc)
         return Evaluation(value, grad, hess, dist)
+
+    def pair_distance(self, p: torch.Tensor, pairs: ActivePairs) -> torch.Tensor:
+        """Exact distance ``(P_active,)`` between the polygons of each pair in ``pairs`` at ``p``."""
+        return self._add_contacts(p, pairs, p.new_zeros(self.batch), None, None, 0, True)[3]
 
     def overlapping(self, p: torch.Tensor, pairs: ActivePairs) -> torch.Tensor:
         """``(B,)`` True where some active pair of polygons overlaps at ``p`` (separating axes)."""
@@ -204,30 +235,28 @@ class StepProblem:
             hess = hess.reshape(-1).index_add(0, flat.reshape(-1), sh.reshape(-1)).reshape(hess.shape)
         return value, grad, hess
 
-    def _lag_friction(self) -> None:
+    def _lag_friction(self) -> FrictionStencils:
         """Normal forces, tangents and contact points at ``p₀`` of every vertex within d̂."""
         sc, prm, p0 = self.scene, self.params, self.p0
-        empty_long = torch.zeros(0, dtype=torch.long, device=p0.device)
-        self.fr_b = self.fr_i = self.fr_j = empty_long
-        if self.params.friction_slip <= 0 or not (sc.pair_friction > 0).any():
-            return
+        long0 = torch.zeros(0, dtype=torch.long, device=p0.device)
+        vec0 = p0.new_zeros(0, 2)
+        none = FrictionStencils(long0, long0, long0, vec0, vec0, vec0, p0.new_zeros(0), p0.new_zeros(0))
+        if not (sc.pair_friction > 0).any():
+            return none
         pairs = self.active_pairs(p0, margin=0.0)
         if pairs.b.numel() == 0:
-            return
+            return none
         _, _, _, cp = self._contact_eval(p0, pairs, order=0, project=True)
         s = cp.sq_dist
         touching = (s < self.s_hat) & sc.vertex_mask[pairs.i] & (sc.pair_friction[pairs.pair] > 0)[:, None]
         k, v = touching.nonzero(as_tuple=True)
-        if k.numel() == 0:
-            return
         s_k = s[k, v]
         _, b1, _ = barrier(s_k, self.s_hat, prm.barrier)
         d_k = s_k.sqrt()
         normal_local = cp.diff[k, v] / d_k[:, None]
-        j = pairs.j[k]
-        self.fr_b, self.fr_i, self.fr_j = pairs.b[k], pairs.i[k], j
-        self.fr_vertex = sc.vertices[pairs.i[k], v]
-        self.fr_point = cp.point[k, v]
-        self.fr_tangent = rotate(p0[self.fr_b, j, 2], perp(normal_local))
-        self.fr_force = prm.contact_stiffness * (-b1) * 2 * d_k
-        self.fr_mu = sc.pair_friction[pairs.pair[k]]
+        b, j = pairs.b[k], pairs.j[k]
+        return FrictionStencils(
+            b, pairs.i[k], j, sc.vertices[pairs.i[k], v], cp.point[k, v],
+            rotate(p0[b, j, 2], perp(normal_local)), prm.contact_stiffness * (-b1) * 2 * d_k,
+            sc.pair_friction[pairs.pair[k]],
+        )

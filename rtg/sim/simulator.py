@@ -8,7 +8,7 @@ from typing import NamedTuple
 import torch
 
 from rtg.sim.geometry import transform_points
-from rtg.sim.newton import NewtonInfo, NewtonOptions, newton_solve
+from rtg.sim.newton import NewtonInfo, NewtonOptions, feasible_start, newton_solve
 from rtg.sim.problem import PhysicsParams, StepProblem
 from rtg.sim.scene import Scene
 from rtg.sim.terms.barrier import BARRIERS, barrier
@@ -136,7 +136,7 @@ class Simulator:
         p0 = state[..., :3]
         pm = p0 - self.dt * state[..., 3:]
         problem = StepProblem(self.tensors, self.params, p0, pm, control)
-        p1, info = newton_solve(problem, p0, self.newton)
+        p1, info = newton_solve(problem, feasible_start(problem, p0, 2 * p0 - pm), self.newton)
         nxt = torch.cat([p1, (p1 - p0) / self.dt], -1).reshape(*lead, self.num_bodies, 6)
         self.last_info = info
         return (nxt, info) if return_info else nxt

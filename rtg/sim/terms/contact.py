@@ -4,9 +4,9 @@ For a vertex ``v`` of body i, ``q`` is its position in the frame of body j and
 ``s = dist(q, body j)²`` the exact squared point-to-polygon distance (minimum over edge segments;
 the distance to a convex set is C¹ outside it). The stencil energy is ``κ b(s)`` with ``b`` from
 :mod:`rtg.sim.terms.barrier`. In q-space ``∇s = 2 (q - q*)`` and ``∇²s`` is ``2 n nᵀ`` on an edge
-and ``2 I`` at a corner, so the stencil's value, gradient and Hessian are closed forms; its
-PSD projection keeps the curvature along ``u = (q - q*) / |q - q*|`` only, ``max(0, 4 s b'' + 2 b')``,
-and drops the rigid-map curvature (a Gauss-Newton projection, PSD by construction).
+and ``2 I`` at a corner, so the stencil's value, gradient and Hessian are closed forms. The
+projected Hessian is the exact 6×6 pair Hessian (summed over the pair's vertices) with its
+negative eigenvalues clamped to 0, as IPC projects each contact stencil.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 
 from rtg.sim.terms.barrier import barrier
-from rtg.sim.terms.kinematics import relative_position
+from rtg.sim.terms.kinematics import psd_project, relative_position
 
 __all__ = ["ClosestPoints", "closest_points", "contact_stencils"]
 
@@ -42,19 +42,21 @@ def closest_points(
     Degenerate (padding) edges, marked False in ``edge_valid``, are zero-length segments at a real
     vertex, so they never change the minimum; they are excluded from the inside test.
     """
-    rel = q[..., :, None, :] - edge_start[..., None, :, :]  # (..., V, E, 2)
-    len2 = (edge_vec * edge_vec).sum(-1).clamp_min(torch.finfo(q.dtype).tiny)[..., None, :]
-    t = ((rel * edge_vec[..., None, :, :]).sum(-1) / len2).clamp(0, 1)
-    d = rel - t[..., None] * edge_vec[..., None, :, :]
-    s = (d * d).sum(-1)
-    s_min, k = s.min(-1)
-    gather = lambda x: torch.gather(x, -2, k[..., None, None].expand(*k.shape, 1, 2)).squeeze(-2)  # noqa: E731
-    diff = gather(d)
-    t_k = torch.gather(t, -1, k[..., None]).squeeze(-1)
+    qx, qy = q[..., :, None, 0], q[..., :, None, 1]  # (..., V, 1)
+    ax, ay = edge_start[..., None, :, 0], edge_start[..., None, :, 1]  # (..., 1, E)
+    ex, ey = edge_vec[..., None, :, 0], edge_vec[..., None, :, 1]
+    rx, ry = qx - ax, qy - ay  # (..., V, E)
+    len2 = (ex * ex + ey * ey).clamp_min(torch.finfo(q.dtype).tiny)
+    t = ((rx * ex + ry * ey) / len2).clamp(0, 1)
+    dx, dy = rx - t * ex, ry - t * ey
+    s_min, k = (dx * dx + dy * dy).min(-1)
+    pick = lambda x: torch.gather(x, -1, k[..., None]).squeeze(-1)  # noqa: E731
+    diff = torch.stack([pick(dx), pick(dy)], -1)
+    t_k = pick(t)
     normal = torch.gather(edge_normal, -2, k[..., None].expand(*k.shape, 2))
     on_edge = (t_k > 0) & (t_k < 1)
-    height = (rel * edge_normal[..., None, :, :]).sum(-1)
-    height = torch.where(edge_valid[..., None, :], height, torch.full_like(height, -torch.inf))
+    height = rx * edge_normal[..., None, :, 0] + ry * edge_normal[..., None, :, 1]
+    height = torch.where(edge_valid[..., None, :], height, -torch.inf)
     inside = height.amax(-1) < 0
     return ClosestPoints(diff, s_min, on_edge, normal, inside, q - diff)
 
@@ -81,7 +83,7 @@ def contact_stencils(
         s_hat: squared activation distance d̂².
         kind: barrier kind (``"ipc"`` or ``"log"``).
         order: 0 for the value only, 1 adds the gradient, 2 adds the Hessian.
-        project: PSD-project the Hessian (see module docstring) instead of the exact one.
+        project: PSD-project each pair's Hessian instead of returning the exact one.
 
     Returns:
         ``(value (P,), grad (P, 6) | None, hess (P, 6, 6) | None, closest)``; the value is +inf
@@ -103,12 +105,6 @@ def contact_stencils(
     grad = (jac.transpose(-1, -2) @ g_q[..., None]).squeeze(-1).sum(-2)
     if order == 1:
         return value, grad, None, cp
-    if project:
-        curv = (kappa * w * (4 * s * b2 + 2 * b1)).clamp_min(0)
-        u = cp.diff / s.sqrt()[..., None]
-        h_q = curv[..., None, None] * u[..., :, None] * u[..., None, :]
-        hess = (jac.transpose(-1, -2) @ h_q @ jac).sum(-3)
-        return value, grad, hess, cp
     eye = torch.eye(2, dtype=q.dtype, device=q.device)
     n = cp.normal
     h_s = torch.where(cp.on_edge[..., None, None], 2 * n[..., :, None] * n[..., None, :], 2 * eye)
@@ -116,4 +112,4 @@ def contact_stencils(
         4 * b2[..., None, None] * cp.diff[..., :, None] * cp.diff[..., None, :] + b1[..., None, None] * h_s
     )
     hess = (jac.transpose(-1, -2) @ h_q @ jac + curvature(g_q)).sum(-3)
-    return value, grad, hess, cp
+    return value, grad, psd_project(hess) if project else hess, cp

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["perp", "rotate", "world_offset", "relative_position"]
+__all__ = ["perp", "psd_project", "rotate", "world_offset", "relative_position"]
 
 
 def perp(v: torch.Tensor) -> torch.Tensor:
@@ -84,3 +84,11 @@ def relative_position(pose_i: torch.Tensor, v: torch.Tensor, pose_j: torch.Tenso
         return out
 
     return q, jac, curvature
+
+
+def psd_project(hess: torch.Tensor) -> torch.Tensor:
+    """Nearest PSD matrices (Frobenius): clamp the eigenvalues of symmetric ``(..., n, n)`` at 0."""
+    if hess.shape[0] == 0:
+        return hess
+    evals, evecs = torch.linalg.eigh(hess)
+    return (evecs * evals.clamp_min(0)[..., None, :]) @ evecs.transpose(-1, -2)

@@ -2,14 +2,14 @@
 
 Hinges (``k/2 |r|²``) and lagged friction (``μ λ f0(|τ·r|)``) are both functions of such an offset,
 so both share this chain rule: ``∇ = Jᵀ g_r``, ``∇² = Jᵀ H_r J + Σ_k (g_r)_k ∇² r_k``; the
-projected Hessian keeps ``Jᵀ H_r J`` (``H_r`` is PSD for both terms) and drops the rigid curvature.
+projected Hessian clamps the negative eigenvalues of each 6×6 stencil Hessian to 0.
 """
 
 from __future__ import annotations
 
 import torch
 
-from rtg.sim.terms.kinematics import world_offset
+from rtg.sim.terms.kinematics import psd_project, world_offset
 from rtg.sim.terms.mollifier import friction_mollifier
 
 __all__ = ["hinge_stencils", "friction_stencils"]
@@ -19,10 +19,8 @@ def _chain(jac, curvature, g_r, h_r, order: int, project: bool):
     grad = (jac.transpose(-1, -2) @ g_r[..., None]).squeeze(-1) if order >= 1 else None
     if order < 2:
         return grad, None
-    hess = jac.transpose(-1, -2) @ h_r @ jac
-    if not project:
-        hess = hess + curvature(g_r)
-    return grad, hess
+    hess = jac.transpose(-1, -2) @ h_r @ jac + curvature(g_r)
+    return grad, psd_project(hess) if project else hess
 
 
 def hinge_stencils(pose_a, anchor_a, pose_b, anchor_b, stiffness: float, order: int = 2, project: bool = True):
