@@ -208,10 +208,11 @@ def polygons_overlap(
 
 
 def _edge_normals(verts: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Outward edge normals (unnormalised) from each real vertex to the next real vertex."""
+    """Outward unit edge normals from each real vertex to the next real vertex."""
     nxt = _next_real_vertex(verts, mask)
     e = nxt - verts
-    return torch.stack([e[..., 1], -e[..., 0]], -1)
+    n = torch.stack([e[..., 1], -e[..., 0]], -1)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(n.dtype).tiny)
 
 
 def _next_real_vertex(verts: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

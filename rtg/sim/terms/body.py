@@ -21,14 +21,23 @@ __all__ = ["inertia", "damping", "external_force", "bounded_force"]
 
 
 def inertia(p1, p0, pm, mass, moment, dt: float, project: bool = True):
-    """Exact inertia energy of every body (see module docstring)."""
-    a = p1[..., :2] - 2 * p0[..., :2] + pm[..., :2]
-    d10, d0m, d1m = p1[..., 2] - p0[..., 2], p0[..., 2] - pm[..., 2], p1[..., 2] - pm[..., 2]
+    """Exact inertia energy of every body (see module docstring).
+
+    The rotational part is evaluated in a cancellation-free form: with ``a = θ₁ - θ₀`` and
+    ``b = θ₀ - θ₋₁``, ``6 - 4cos a - 4cos b + 2cos(a+b) = 4(sin²(a/2) + sin²(b/2))² +
+    4cos²((a+b)/2) sin²((a-b)/2)``, so Ψ keeps its relative precision at small rotations.
+    """
+    acc = p1[..., :2] - 2 * p0[..., :2] + pm[..., :2]
+    a, b = p1[..., 2] - p0[..., 2], p0[..., 2] - pm[..., 2]
+    sa, sb = torch.sin(a / 2), torch.sin(b / 2)
+    half_sum, half_diff = (a + b) / 2, (a - b) / 2
     k_lin, k_rot = mass / dt**2, moment / (2 * dt**2)
-    value = (0.5 * k_lin * (a * a).sum(-1) + k_rot * (6 - 4 * torch.cos(d10) - 4 * torch.cos(d0m) + 2 * torch.cos(d1m))).sum(-1)
-    g_rot = k_rot * (4 * torch.sin(d10) - 2 * torch.sin(d1m))
-    grad = torch.cat([k_lin[..., None] * a, g_rot[..., None]], -1)
-    h_rot = k_rot * (4 * torch.cos(d10) - 2 * torch.cos(d1m))
+    rot = 4 * (sa * sa + sb * sb) ** 2 + 4 * (torch.cos(half_sum) * torch.sin(half_diff)) ** 2
+    value = (0.5 * k_lin * (acc * acc).sum(-1) + k_rot * rot).sum(-1)
+    # d/da [6 - 4cos a - 4cos b + 2cos(a+b)] = 4 sin a - 2 sin(a+b), written without cancellation
+    g_rot = k_rot * (4 * torch.cos(half_sum) * torch.sin(half_diff) + 8 * sa * sb * torch.sin(half_sum))
+    grad = torch.cat([k_lin[..., None] * acc, g_rot[..., None]], -1)
+    h_rot = k_rot * (4 * torch.cos(a) - 2 * torch.cos(a + b))
     if project:
         h_rot = h_rot.clamp_min(0)
     hess = torch.cat([k_lin.expand_as(h_rot)[..., None].expand(*h_rot.shape, 2), h_rot[..., None]], -1)
@@ -39,7 +48,8 @@ def damping(p1, p0, mass, moment, dt: float, coefficient: float, project: bool =
     """Damping (table friction) energy of every body (see module docstring)."""
     dc, dth = p1[..., :2] - p0[..., :2], p1[..., 2] - p0[..., 2]
     k_lin, k_rot = coefficient * mass / dt**2, coefficient * moment / dt**2
-    value = (0.5 * k_lin * (dc * dc).sum(-1) + k_rot * (1 - torch.cos(dth))).sum(-1)
+    half = torch.sin(dth / 2)
+    value = (0.5 * k_lin * (dc * dc).sum(-1) + 2 * k_rot * half * half).sum(-1)  # 1 - cos = 2 sin²(·/2)
     grad = torch.cat([k_lin[..., None] * dc, (k_rot * torch.sin(dth))[..., None]], -1)
     h_rot = k_rot * torch.cos(dth)
     if project:

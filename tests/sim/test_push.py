@@ -1,0 +1,107 @@
+"""The push action: placement rule, tracking, and zero overlaps over many random pushes."""
+
+import math
+
+import pytest
+import torch
+
+from rtg.sim import Scene, Simulator, drive_pusher, polygons_overlap, push, pusher_start, rectangle, regular_polygon
+
+from tests.sim.scenes import any_overlap, chain_scene, mixed_bodies, random_states
+
+f64 = torch.float64
+
+
+@pytest.mark.parametrize("shape, angle", [("box", 0.0), ("box", 1.5 * math.pi), ("disk", 0.25 * math.pi)])
+def test_centred_push_moves_object_along_the_push_direction(shape, angle):
+    """Through a face centre (box) or the centre of a 12-gon; a box pushed at a corner would turn."""
+    obj = rectangle(1.0, 1.0) if shape == "box" else regular_polygon(12, 0.5, phase=math.pi / 12)
+    sim = Simulator(Scene([regular_polygon(12, 0.25, density=50.0), obj]))
+    s = torch.zeros(2, 6, dtype=f64)
+    out = push(sim, s, torch.tensor(1), torch.tensor(angle), stride=2.0)
+    d = torch.tensor([math.cos(angle), math.sin(angle)], dtype=f64)
+    moved = out.state[1, :2]
+    # the pusher starts d̂ behind the object and travels 2.0: the object moves 2.0 - d̂ - gap - lag
+    along = float(moved @ d)
+    assert 1.9 < along < 2.0, along
+    assert abs(float(moved @ torch.tensor([-d[1], d[0]]))) < 1e-6
+    assert abs(float(out.state[1, 2])) < 1e-4  # a centred push does not rotate the object
+    assert out.converged and out.valid
+
+
+def test_placement_is_the_largest_negative_alpha_with_clearance():
+    sim = Simulator(Scene(mixed_bodies()))
+    gen = torch.Generator().manual_seed(0)
+    s = random_states(sim, 64, gen, half_width=2.4)  # crowded: other bodies often block the way
+    body = torch.randint(1, 7, (64,), generator=gen)
+    angle = torch.randint(0, 8, (64,), generator=gen).to(f64) * math.pi / 4
+    d = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    start = pusher_start(sim, s, body, d)
+    alpha = ((start - s[torch.arange(64), body, :2]) * d).sum(-1)
+    assert (alpha < 0).all()
+    clearance = sim.params.contact_distance
+
+    def blocked(a):
+        x = s.clone()
+        x[:, 0, :2] = s[torch.arange(64), body, :2] + a[:, None] * d
+        x[:, 0, 2] = 0
+        w = sim.world_vertices(x)
+        m = sim.scene.vertex_mask
+        return polygons_overlap(w[:, :1].expand_as(w[:, 1:]), m[0], w[:, 1:], m[1:], tol=clearance * (1 - 1e-9)).any(-1)
+
+    assert not blocked(alpha).any()  # clear at the chosen α
+    assert blocked(alpha + 1e-6).all()  # and any larger α is not
+    # somewhere in between the pusher would be clear again only if α were not the largest: sample
+    for frac in torch.linspace(0.02, 0.98, 25, dtype=f64):
+        a = alpha * frac
+        assert blocked(a).all()
+
+
+def test_invalid_start_leaves_state_unchanged():
+    sim = Simulator(Scene(mixed_bodies()[:2]))
+    s = torch.zeros(2, 6, dtype=f64)
+    out = drive_pusher(sim, s, torch.tensor([0.1, 0.0], dtype=f64), torch.tensor([1.0, 0.0], dtype=f64))
+    assert not out.valid and torch.equal(out.state, s)
+    with pytest.raises(ValueError, match="body must be in 1..1"):
+        push(sim, s, torch.tensor(0), torch.tensor(0.0))
+    with pytest.raises(ValueError, match="substeps"):
+        drive_pusher(sim, s, torch.zeros(2, dtype=f64), torch.ones(2, dtype=f64), substeps=0)
+
+
+def test_no_overlap_and_no_nan_over_a_thousand_random_pushes_in_mixed_scenes():
+    sim = Simulator(Scene(mixed_bodies()))
+    gen = torch.Generator().manual_seed(1)
+    s = random_states(sim, 256, gen, half_width=2.6)
+    pushes = 0
+    for _ in range(4):  # 4 consecutive random pushes of 256 scenes
+        body = torch.randint(1, 7, (256,), generator=gen)
+        angle = torch.randint(0, 8, (256,), generator=gen).to(f64) * math.pi / 4
+        out = push(sim, s, body, angle)
+        assert torch.isfinite(out.state).all()
+        assert not any_overlap(sim, out.state).any()
+        assert out.converged.float().mean() > 0.99
+        s = out.state
+        pushes += 256
+    assert pushes >= 1000
+
+
+def test_hinged_chain_stays_intact_and_free_of_overlaps():
+    scene = chain_scene(6)
+    sim = Simulator(scene)
+    gen = torch.Generator().manual_seed(2)
+    s = torch.zeros(64, 7, 6, dtype=f64)
+    s[:, :, :3] = scene.rest_poses
+    from rtg.sim.problem import StepProblem
+
+    residual = lambda x: StepProblem(sim.tensors, sim.params, x[..., :3], x[..., :3], torch.zeros(x.shape[0], 3, dtype=f64)).joint_residual(x[..., :3])  # noqa: E731
+    worst = 0.0
+    for _ in range(6):
+        body = torch.randint(1, 7, (64,), generator=gen)
+        angle = torch.randint(0, 8, (64,), generator=gen).to(f64) * math.pi / 4
+        out = push(sim, s, body, angle)
+        s = out.state
+        assert torch.isfinite(s).all() and not any_overlap(sim, s).any()
+        worst = max(worst, float(residual(s).max()))
+    print(f"worst hinge residual after pushes: {worst:.2e}")
+    assert worst < 1e-3
+    assert (s[:, 1:, :2] - scene.rest_poses[1:, :2]).norm(dim=-1).max() > 0.5  # the chain did move
