@@ -9,6 +9,7 @@ from rtg.sim.geometry import Polygon, polygons_overlap, rectangle, regular_polyg
 from rtg.sim.newton import NewtonInfo, NewtonOptions
 from rtg.sim.push import PushResult, drive_pusher, push, pusher_start
 from rtg.sim.scene import Hinge, Scene
+from rtg.sim.scenes import hinged_chain, mixed_scene, random_placements
 from rtg.sim.simulator import MODES, ResidualJacobians, Simulator
 
 __all__ = [
@@ -22,9 +23,12 @@ __all__ = [
     "Scene",
     "Simulator",
     "drive_pusher",
+    "hinged_chain",
+    "mixed_scene",
     "polygons_overlap",
     "push",
     "pusher_start",
+    "random_placements",
     "rectangle",
     "regular_polygon",
     "transform_points",

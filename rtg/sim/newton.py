@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import torch
 
-from rtg.sim.problem import ActivePairs, StepProblem
+from rtg.sim.problem import ContactSet, Evaluation, StepProblem
 
 _HALVINGS_PER_BATCH = 8
 
@@ -84,34 +84,40 @@ def newton_solve(problem: StepProblem, p_init: torch.Tensor, options: NewtonOpti
     p = p_init.clone()
     B = p.shape[0]
     radius = problem.scene.radius
+    project = options.hessian == "projected"
     tol = options.tolerance if p.dtype == torch.float64 else max(options.tolerance, 1e-5)
     iterations = torch.zeros(B, dtype=torch.long, device=p.device)
     converged = torch.zeros(B, dtype=torch.bool, device=p.device)
+    grad_norm = torch.zeros(B, dtype=p.dtype, device=p.device)
     idx = torch.arange(B, device=p.device)  # the elements still iterating
     sub = problem
-    for _ in range(options.max_iterations):
-        q = p[idx]
-        ev = sub.evaluate(q, sub.active_pairs(q, 0.0), order=2, project=options.hessian == "projected")
+    q = p.clone()
+    ev = sub.evaluate(q, sub.active_pairs(q, 0.0), order=2, project=project)
+    for it in range(options.max_iterations + 1):
+        grad_norm[idx] = ev.grad.abs().amax(-1)
         dx = _newton_direction(ev.hess, ev.grad).reshape(q.shape)
         disp = (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)
         running = disp > tol
         converged[idx[~running]] = True
+        if it == options.max_iterations or not running.any():
+            break
         dx = torch.where(running[:, None, None], dx, torch.zeros_like(dx))
         alpha = _trust_region(dx, options)
-        reach = alpha * dx[..., :2].norm(dim=-1).amax(-1)  # farthest any body can move this step
+        reach = alpha * (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)  # farthest any vertex moves
         pairs = sub.active_pairs(q, 2 * reach)
         if options.ccd:
             alpha = alpha * _conservative_advancement(q, dx, pairs, sub.pair_distance(q, pairs), radius, options)
-        q, accepted = _line_search(sub, pairs, q, dx, alpha, ev.value, ev.grad, running, 2 * reach, options)
+        q, accepted, ev = _line_search(sub, pairs, q, dx, alpha, ev, running, 2 * reach, project, options)
         p[idx] = q
         iterations[idx] += running.long()
         keep = running & accepted
         if not keep.any():
             break
         if not keep.all():
-            idx, sub = idx[keep], sub.select(keep.nonzero(as_tuple=True)[0])
-    grad = problem.evaluate(p, problem.active_pairs(p, 0.0), order=1).grad
-    return p, NewtonInfo(iterations, grad.abs().amax(-1), converged)
+            rows = keep.nonzero(as_tuple=True)[0]
+            idx, sub, q = idx[rows], sub.select(rows), q[rows]
+            ev = Evaluation(ev.value[rows], ev.grad[rows], ev.hess[rows], ev.pair_distance)
+    return p, NewtonInfo(iterations, grad_norm, converged)
 
 
 def feasible_start(problem: StepProblem, p0: torch.Tensor, guess: torch.Tensor, tries: int = 4) -> torch.Tensor:
@@ -122,7 +128,7 @@ def feasible_start(problem: StepProblem, p0: torch.Tensor, guess: torch.Tensor, 
     (``2 p₀ - p₋₁``: constant velocity) without ever starting from an infeasible point.
     """
     step = guess - p0
-    reach = step[..., :2].norm(dim=-1).amax(-1)
+    reach = (step[..., :2].norm(dim=-1) + problem.scene.radius * step[..., 2].abs()).amax(-1)
     pairs = problem.active_pairs(p0, 2 * reach)
     out = p0.clone()
     pending = reach > 0
@@ -166,7 +172,7 @@ def _trust_region(dx: torch.Tensor, options: NewtonOptions) -> torch.Tensor:
     return torch.minimum(options.max_step / lin.clamp_min(tiny), options.max_rotation / rot.clamp_min(tiny)).clamp(max=1.0)
 
 
-def _conservative_advancement(p, dx, pairs: ActivePairs, distance, radius, options: NewtonOptions) -> torch.Tensor:
+def _conservative_advancement(p, dx, pairs: ContactSet, distance, radius, options: NewtonOptions) -> torch.Tensor:
     """Largest step fraction along ``dx`` for which no active pair can come into contact.
 
     The vertices of body i, seen in the frame of body j, travel at most
@@ -174,44 +180,51 @@ def _conservative_advancement(p, dx, pairs: ActivePairs, distance, radius, optio
     polygons cannot touch while that stays below their current distance (for convex polygons the
     distance is the smallest vertex-to-polygon distance, both ways).
     """
-    B = p.shape[0]
-    alpha = torch.ones(B, dtype=p.dtype, device=p.device)
-    if pairs.b.numel() == 0:
+    alpha = torch.ones(p.shape[0], dtype=p.dtype, device=p.device)
+    if pairs.pair_b.numel() == 0:
         return alpha
-    b, i, j = pairs.b, pairs.i, pairs.j
-    dci = dx[b, i, :2] - dx[b, j, :2]
-    dth_i, dth_j = dx[b, i, 2], dx[b, j, 2]
-    cij = (p[b, i, :2] - p[b, j, :2]).norm(dim=-1)
-    travel = dci.norm(dim=-1) * (1 + dth_j.abs()) + radius[i] * (dth_i - dth_j).abs() + dth_j.abs() * cij
-    gap = torch.cat([distance, distance])
-    frac = (options.ccd_safety * gap / travel.clamp_min(torch.finfo(p.dtype).tiny)).clamp(max=1.0)
-    return alpha.scatter_reduce(0, b, frac, reduce="amin")
+    b = pairs.pair_b
+    for i, j in ((pairs.pair_i, pairs.pair_j), (pairs.pair_j, pairs.pair_i)):
+        dci = dx[b, i, :2] - dx[b, j, :2]
+        dth_i, dth_j = dx[b, i, 2], dx[b, j, 2]
+        cij = (p[b, i, :2] - p[b, j, :2]).norm(dim=-1)
+        travel = dci.norm(dim=-1) * (1 + dth_j.abs()) + radius[i] * (dth_i - dth_j).abs() + dth_j.abs() * cij
+        frac = (options.ccd_safety * distance / travel.clamp_min(torch.finfo(p.dtype).tiny)).clamp(max=1.0)
+        alpha = alpha.scatter_reduce(0, b, frac, reduce="amin")
+    return alpha
 
 
-def _line_search(problem, pairs, p, dx, alpha, value, grad, running, margin, options: NewtonOptions):
-    """Backtracking on Ψ (Armijo, c = 1e-4) and feasibility; returns poses and success flags.
+def _line_search(problem, pairs, p, dx, alpha, ev, running, margin, project, options: NewtonOptions):
+    """Backtracking on Ψ (Armijo, c = 1e-4) and feasibility.
 
-    The full step is tried for the whole batch; the elements that reject it try the next
-    halvings several at a time in one batched evaluation, so a line search rarely costs more than
-    two evaluations of Ψ.
+    The full step is tried for the whole batch with the value, gradient and Hessian evaluated at
+    once, so that an accepted step already carries the next Newton iteration's derivatives. The
+    elements that reject it try further halvings several at a time in one batched evaluation of Ψ
+    alone, and are then re-evaluated at their accepted poses.
+
+    Returns:
+        The poses, per-element success flags and the evaluation at the returned poses (rows of
+        elements that failed are stale).
     """
+    value, grad = ev.value, ev.grad
     slope = (grad * dx.reshape(grad.shape)).sum(-1)
     noise = 64 * torch.finfo(p.dtype).eps * value.abs()
 
-    def acceptable(prob, prs, cand, a, v, sl, nz):
-        trial = prob.evaluate(cand, prs, order=0).value
+    def acceptable(prob, prs, cand, trial, a, v, sl, nz):
         ok = torch.isfinite(trial) & (trial <= v + 1e-4 * a * sl + nz)
         if not options.ccd and ok.any():
             ok &= ~prob.overlapping(cand, prs)
         return ok
 
     cand = p + alpha[:, None, None] * dx
-    ok = running & acceptable(problem, pairs, cand, alpha, value, slope, noise)
+    trial = problem.evaluate(cand, pairs, order=2, project=project)
+    ok = running & acceptable(problem, pairs, cand, trial.value, alpha, value, slope, noise)
     p = torch.where(ok[:, None, None], cand, p)
     pending = running & ~ok
     if not pending.any():
-        return p, running
+        return p, running, trial
     accepted = running & ~pending
+    retry = pending.clone()
     tried = 0
     while pending.any() and tried < options.max_line_search:
         idx = pending.nonzero(as_tuple=True)[0]
@@ -221,7 +234,8 @@ def _line_search(problem, pairs, p, dx, alpha, value, grad, running, margin, opt
         a = alpha[rep] * (0.5**halvings).repeat_interleave(idx.numel())
         sub = problem.select(rep)
         cand = p[rep] + a[:, None, None] * dx[rep]
-        ok_k = acceptable(sub, sub.active_pairs(p[rep], margin[rep]), cand, a, value[rep], slope[rep], noise[rep])
+        prs = sub.active_pairs(p[rep], margin[rep])
+        ok_k = acceptable(sub, prs, cand, sub.evaluate(cand, prs, order=0).value, a, value[rep], slope[rep], noise[rep])
         ok_k = ok_k.reshape(k, idx.numel())
         found = ok_k.any(0)
         first = ok_k.float().argmax(0)  # the largest acceptable step
@@ -230,4 +244,11 @@ def _line_search(problem, pairs, p, dx, alpha, value, grad, running, margin, opt
         accepted[idx] = found
         pending[idx] = ~found
         tried += k
-    return p, accepted
+    redo = (retry & accepted).nonzero(as_tuple=True)[0]
+    if redo.numel():
+        sub = problem.select(redo)
+        fresh = sub.evaluate(p[redo], sub.active_pairs(p[redo], 0.0), order=2, project=project)
+        value, grad, hess = trial.value.clone(), trial.grad.clone(), trial.hess.clone()
+        value[redo], grad[redo], hess[redo] = fresh.value, fresh.grad, fresh.hess
+        trial = Evaluation(value, grad, hess, trial.pair_distance)
+    return p, accepted, trial

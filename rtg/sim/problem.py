@@ -23,7 +23,7 @@ from rtg.sim.terms.contact import contact_stencils
 from rtg.sim.terms.kinematics import perp, rotate
 from rtg.sim.terms.two_point import friction_stencils, hinge_stencils
 
-__all__ = ["PhysicsParams", "ActivePairs", "FrictionStencils", "Evaluation", "StepProblem", "edge_data"]
+__all__ = ["PhysicsParams", "ContactSet", "FrictionStencils", "Evaluation", "StepProblem", "edge_data"]
 
 
 @dataclass(frozen=True)
@@ -42,16 +42,23 @@ class PhysicsParams:
     joint_stiffness: float
 
 
-class ActivePairs(NamedTuple):
-    """Ordered body pairs (vertices of ``i`` against body ``j``) in batch element ``b``.
+class ContactSet(NamedTuple):
+    """What the broad phase keeps: body pairs and vertex stencils that can touch during a step.
 
-    The first half holds ``(i, j)`` of each active collision pair, the second half ``(j, i)``.
+    Pairs are collision pairs whose bounding circles are within ``d̂ + margin``; a stencil is a
+    vertex of body ``i`` within ``d̂ + margin`` of the bounding circle of body ``j`` (both ways).
     """
 
-    b: torch.Tensor
-    i: torch.Tensor
-    j: torch.Tensor
-    pair: torch.Tensor  # index into scene collision_pairs
+    pair_b: torch.Tensor  # (P,) batch element of each kept pair
+    pair_i: torch.Tensor  # (P,) body indices, i < j
+    pair_j: torch.Tensor
+    pair_index: torch.Tensor  # (P,) index into the scene's collision_pairs
+    reach: torch.Tensor  # (P,) d̂ + margin: a lower bound on the distance of pairs with no stencil
+    b: torch.Tensor  # (S,) batch element of each vertex stencil
+    i: torch.Tensor  # (S,) body owning the vertex
+    j: torch.Tensor  # (S,) body it may touch
+    vertex: torch.Tensor  # (S,) vertex index in body i
+    pair: torch.Tensor  # (S,) index into the pair list
 
 
 class FrictionStencils(NamedTuple):
@@ -71,7 +78,7 @@ class Evaluation(NamedTuple):
     value: torch.Tensor  # (B,)
     grad: torch.Tensor | None  # (B, 3N)
     hess: torch.Tensor | None  # (B, 3N, 3N)
-    pair_distance: torch.Tensor  # (P_active,) exact polygon distance of each active pair
+    pair_distance: torch.Tensor  # (P,) distance of each pair of the contact set (capped at its reach)
 
 
 def edge_data(vertices: torch.Tensor):
@@ -110,30 +117,36 @@ class StepProblem:
         return StepProblem(self.scene, self.params, self.p0[index], self.pm[index], self.control[index], fr)
 
     # ----------------------------------------------------------------------------------------
-    def active_pairs(self, p: torch.Tensor, margin: float | torch.Tensor) -> ActivePairs:
-        """Collision pairs whose bounding circles are closer than ``d̂ + margin`` (all for ``log``).
+    def active_pairs(self, p: torch.Tensor, margin: float | torch.Tensor) -> ContactSet:
+        """The contact set at ``p`` for motions of at most ``margin / 2`` per vertex (all for ``log``).
 
-        ``margin`` is a number or a per-element ``(B,)`` tensor.
+        ``margin`` is a number or a per-element ``(B,)`` tensor. A vertex left out is farther than
+        ``d̂ + margin`` from the other body's bounding circle, so its barrier stays exactly zero.
         """
-        cp = self.scene.collision_pairs
+        sc = self.scene
+        cp = sc.collision_pairs
+        margin = torch.as_tensor(margin, dtype=p.dtype, device=p.device).expand(self.batch)
+        reach = self.params.contact_distance + margin  # (B,)
         if self.params.barrier == "log":
-            mask = torch.ones(self.batch, cp.shape[0], dtype=torch.bool, device=p.device)
-        else:
-            ci, cj = p[:, cp[:, 0], :2], p[:, cp[:, 1], :2]
-            gap = (ci - cj).norm(dim=-1) - self.scene.radius[cp[:, 0]] - self.scene.radius[cp[:, 1]]
-            if isinstance(margin, torch.Tensor):
-                margin = margin[:, None]
-            mask = gap < self.params.contact_distance + margin
-        b, k = mask.nonzero(as_tuple=True)
-        i, j = cp[k, 0], cp[k, 1]
-        return ActivePairs(torch.cat([b, b]), torch.cat([i, j]), torch.cat([j, i]), torch.cat([k, k]))
+            reach = torch.full_like(reach, torch.inf)
+        ci, cj = p[:, cp[:, 0], :2], p[:, cp[:, 1], :2]
+        gap = (ci - cj).norm(dim=-1) - sc.radius[cp[:, 0]] - sc.radius[cp[:, 1]]
+        pb, pk = (gap < reach[:, None]).nonzero(as_tuple=True)
+        pi, pj = cp[pk, 0], cp[pk, 1]
+        n_pairs = pb.shape[0]
+        ob, oi, oj = torch.cat([pb, pb]), torch.cat([pi, pj]), torch.cat([pj, pi])
+        world = rotate(p[ob, oi, 2, None], sc.vertices[oi]) + p[ob, oi, None, :2]  # (2P, V, 2)
+        to_centre = (world - p[ob, oj, None, :2]).norm(dim=-1) - sc.radius[oj, None]
+        k, v = ((to_centre < reach[ob, None]) & sc.vertex_mask[oi]).nonzero(as_tuple=True)
+        pair = torch.arange(n_pairs, device=p.device).repeat(2)
+        return ContactSet(pb, pi, pj, pk, reach[pb], ob[k], oi[k], oj[k], v, pair[k])
 
-    def evaluate(self, p: torch.Tensor, pairs: ActivePairs, order: int = 2, project: bool = True) -> Evaluation:
+    def evaluate(self, p: torch.Tensor, pairs: ContactSet, order: int = 2, project: bool = True) -> Evaluation:
         """Ψ at ``p (B, N, 3)`` (+inf where a vertex is inside a body) and its derivatives.
 
         Args:
             p: candidate poses.
-            pairs: from :meth:`active_pairs` (must cover every pair within d̂ at ``p``).
+            pairs: from :meth:`active_pairs` (must cover every vertex within d̂ at ``p``).
             order: 0 value, 1 value and gradient, 2 value, gradient and Hessian.
             project: PSD-project the Hessian (for Newton) instead of the exact one.
         """
@@ -166,17 +179,16 @@ class StepProblem:
             value, grad, hess = self._scatter(value, grad, hess, (hv, hg, hh), jb, ja, jc)
         return Evaluation(value, grad, hess, dist)
 
-    def pair_distance(self, p: torch.Tensor, pairs: ActivePairs) -> torch.Tensor:
+    def pair_distance(self, p: torch.Tensor, pairs: ContactSet) -> torch.Tensor:
         """Exact distance ``(P_active,)`` between the polygons of each pair in ``pairs`` at ``p``."""
         return self._add_contacts(p, pairs, p.new_zeros(self.batch), None, None, 0, True)[3]
 
-    def overlapping(self, p: torch.Tensor, pairs: ActivePairs) -> torch.Tensor:
-        """``(B,)`` True where some active pair of polygons overlaps at ``p`` (separating axes)."""
+    def overlapping(self, p: torch.Tensor, pairs: ContactSet) -> torch.Tensor:
+        """``(B,)`` True where some pair of the contact set overlaps at ``p`` (separating axes)."""
         hit = torch.zeros(self.batch, dtype=torch.bool, device=p.device)
-        half = pairs.b.shape[0] // 2
-        if half == 0:
+        if pairs.pair_b.numel() == 0:
             return hit
-        b, i, j = pairs.b[:half], pairs.i[:half], pairs.j[:half]
+        b, i, j = pairs.pair_b, pairs.pair_i, pairs.pair_j
         sc = self.scene
         wi = transform_points(sc.vertices[i], p[b, i])
         wj = transform_points(sc.vertices[j], p[b, j])
@@ -200,23 +212,20 @@ class StepProblem:
         jb = torch.arange(B, device=jbodies.device).repeat_interleave(jbodies.shape[0])
         return jb, jbodies.repeat(B, 1).unbind(-1)
 
-    def _contact_eval(self, p, pairs: ActivePairs, order: int, project: bool):
+    def _contact_eval(self, p, pairs: ContactSet, order: int, project: bool):
         sc, prm = self.scene, self.params
         start, vec, normal, valid = self.edges
         j = pairs.j
         return contact_stencils(
-            p[pairs.b, pairs.i], sc.vertices[pairs.i], sc.vertex_mask[pairs.i], p[pairs.b, j],
+            p[pairs.b, pairs.i], sc.vertices[pairs.i, pairs.vertex], p[pairs.b, j],
             (start[j], vec[j], normal[j], valid[j]), prm.contact_stiffness, self.s_hat, prm.barrier, order, project,
         )
 
-    def _add_contacts(self, p, pairs: ActivePairs, value, grad, hess, order, project):
+    def _add_contacts(self, p, pairs: ContactSet, value, grad, hess, order, project):
         if pairs.b.numel() == 0:
-            return value, grad, hess, p.new_zeros(0)
+            return value, grad, hess, pairs.reach
         cv, cg, ch, cp = self._contact_eval(p, pairs, order, project)
-        masked = torch.where(self.scene.vertex_mask[pairs.i], cp.sq_dist, torch.inf)
-        d_ordered = masked.amin(-1).sqrt()
-        half = d_ordered.shape[0] // 2
-        dist = torch.minimum(d_ordered[:half], d_ordered[half:])
+        dist = pairs.reach.scatter_reduce(0, pairs.pair, cp.sq_dist.sqrt(), reduce="amin")
         value, grad, hess = self._scatter(value, grad, hess, (cv, cg, ch), pairs.b, pairs.i, pairs.j)
         return value, grad, hess, dist
 
@@ -248,15 +257,14 @@ class StepProblem:
             return none
         _, _, _, cp = self._contact_eval(p0, pairs, order=0, project=True)
         s = cp.sq_dist
-        touching = (s < self.s_hat) & sc.vertex_mask[pairs.i] & (sc.pair_friction[pairs.pair] > 0)[:, None]
-        k, v = touching.nonzero(as_tuple=True)
-        s_k = s[k, v]
+        mu = sc.pair_friction[pairs.pair_index[pairs.pair]]
+        k = ((s < self.s_hat) & (mu > 0)).nonzero(as_tuple=True)[0]
+        s_k = s[k]
         _, b1, _ = barrier(s_k, self.s_hat, prm.barrier)
         d_k = s_k.sqrt()
-        normal_local = cp.diff[k, v] / d_k[:, None]
-        b, j = pairs.b[k], pairs.j[k]
+        normal_local = cp.diff[k] / d_k[:, None]
+        b, i, j = pairs.b[k], pairs.i[k], pairs.j[k]
         return FrictionStencils(
-            b, pairs.i[k], j, sc.vertices[pairs.i[k], v], cp.point[k, v],
-            rotate(p0[b, j, 2], perp(normal_local)), prm.contact_stiffness * (-b1) * 2 * d_k,
-            sc.pair_friction[pairs.pair[k]],
+            b, i, j, sc.vertices[i, pairs.vertex[k]], cp.point[k], rotate(p0[b, j, 2], perp(normal_local)),
+            prm.contact_stiffness * (-b1) * 2 * d_k, mu[k],
         )

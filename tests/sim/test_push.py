@@ -7,7 +7,7 @@ import torch
 
 from rtg.sim import Scene, Simulator, drive_pusher, polygons_overlap, push, pusher_start, rectangle, regular_polygon
 
-from tests.sim.scenes import any_overlap, chain_scene, mixed_bodies, random_states
+from rtg.sim.scenes import hinged_chain, mixed_scene, overlapping_pairs, random_placements
 
 f64 = torch.float64
 
@@ -30,9 +30,9 @@ def test_centred_push_moves_object_along_the_push_direction(shape, angle):
 
 
 def test_placement_is_the_largest_negative_alpha_with_clearance():
-    sim = Simulator(Scene(mixed_bodies()))
+    sim = Simulator(mixed_scene())
     gen = torch.Generator().manual_seed(0)
-    s = random_states(sim, 64, gen, half_width=2.4)  # crowded: other bodies often block the way
+    s = random_placements(sim, 64, gen, half_width=2.4)  # crowded: other bodies often block the way
     body = torch.randint(1, 7, (64,), generator=gen)
     angle = torch.randint(0, 8, (64,), generator=gen).to(f64) * math.pi / 4
     d = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
@@ -58,7 +58,7 @@ def test_placement_is_the_largest_negative_alpha_with_clearance():
 
 
 def test_invalid_start_leaves_state_unchanged():
-    sim = Simulator(Scene(mixed_bodies()[:2]))
+    sim = Simulator(Scene(mixed_scene().bodies[:2]))
     s = torch.zeros(2, 6, dtype=f64)
     out = drive_pusher(sim, s, torch.tensor([0.1, 0.0], dtype=f64), torch.tensor([1.0, 0.0], dtype=f64))
     assert not out.valid and torch.equal(out.state, s)
@@ -69,16 +69,16 @@ def test_invalid_start_leaves_state_unchanged():
 
 
 def test_no_overlap_and_no_nan_over_a_thousand_random_pushes_in_mixed_scenes():
-    sim = Simulator(Scene(mixed_bodies()))
+    sim = Simulator(mixed_scene())
     gen = torch.Generator().manual_seed(1)
-    s = random_states(sim, 256, gen, half_width=2.6)
+    s = random_placements(sim, 256, gen, half_width=2.6)
     pushes = 0
     for _ in range(4):  # 4 consecutive random pushes of 256 scenes
         body = torch.randint(1, 7, (256,), generator=gen)
         angle = torch.randint(0, 8, (256,), generator=gen).to(f64) * math.pi / 4
         out = push(sim, s, body, angle)
         assert torch.isfinite(out.state).all()
-        assert not any_overlap(sim, out.state).any()
+        assert not overlapping_pairs(sim, out.state).any(-1).any()
         assert out.converged.float().mean() > 0.99
         s = out.state
         pushes += 256
@@ -86,7 +86,7 @@ def test_no_overlap_and_no_nan_over_a_thousand_random_pushes_in_mixed_scenes():
 
 
 def test_hinged_chain_stays_intact_and_free_of_overlaps():
-    scene = chain_scene(6)
+    scene = hinged_chain(6)
     sim = Simulator(scene)
     gen = torch.Generator().manual_seed(2)
     s = torch.zeros(64, 7, 6, dtype=f64)
@@ -100,7 +100,7 @@ def test_hinged_chain_stays_intact_and_free_of_overlaps():
         angle = torch.randint(0, 8, (64,), generator=gen).to(f64) * math.pi / 4
         out = push(sim, s, body, angle)
         s = out.state
-        assert torch.isfinite(s).all() and not any_overlap(sim, s).any()
+        assert torch.isfinite(s).all() and not overlapping_pairs(sim, s).any(-1).any()
         worst = max(worst, float(residual(s).max()))
     print(f"worst hinge residual after pushes: {worst:.2e}")
     assert worst < 1e-3

@@ -7,7 +7,7 @@ import torch
 
 from rtg.sim import NewtonOptions, Scene, Simulator, rectangle, regular_polygon
 
-from tests.sim.scenes import any_overlap, mixed_bodies
+from rtg.sim.scenes import mixed_scene, overlapping_pairs, random_placements
 
 f64 = torch.float64
 
@@ -31,7 +31,7 @@ def _collision_run(dt: float, duration: float = 1.0):
     touched = False
     for _ in range(round(duration / dt)):
         s, info = sim.step(s, torch.zeros(3, dtype=f64), return_info=True)
-        assert info.converged.all() and not any_overlap(sim, s[None]).any()
+        assert info.converged.all() and not overlapping_pairs(sim, s[None]).any()
         touched |= bool(s[2, 3] > -0.99)
     p_end, l_end = momenta(s)
     assert touched, "the bodies must actually collide"
@@ -64,7 +64,7 @@ def test_free_body_moves_at_constant_velocity():
 
 
 def test_quasi_static_untouched_body_does_not_move():
-    sim = Simulator(Scene(mixed_bodies()))
+    sim = Simulator(mixed_scene())
     s = torch.zeros(7, 6, dtype=f64)
     s[1:, 0] = torch.arange(6, dtype=f64) * 2.0
     s[0, :2] = torch.tensor([-3.0, 3.0])
@@ -76,7 +76,7 @@ def test_quasi_static_untouched_body_does_not_move():
 
 @pytest.mark.parametrize("mode", ["quasi_static", "dynamic"])
 def test_float32_and_batching_over_leading_dims(mode):
-    sim = Simulator(Scene(mixed_bodies()[:3]), mode=mode, dtype=torch.float32)
+    sim = Simulator(Scene(mixed_scene().bodies[:3]), mode=mode, dtype=torch.float32)
     s = torch.zeros(2, 3, 3, 6)
     s[..., 1, 0], s[..., 2, 0], s[..., 0, 0] = 0.0, 2.0, -1.0
     out = sim.step(s, torch.zeros(2, 3, 3))
@@ -84,7 +84,7 @@ def test_float32_and_batching_over_leading_dims(mode):
 
 
 def test_bad_arguments_are_rejected_with_names():
-    scene = Scene(mixed_bodies()[:2])
+    scene = Scene(mixed_scene().bodies[:2])
     with pytest.raises(ValueError, match="mode must be one of"):
         Simulator(scene, mode="fast")
     with pytest.raises(ValueError, match="barrier must be one of"):
@@ -108,12 +108,11 @@ def test_identical_inputs_give_bit_identical_outputs_and_batching_changes_only_t
     """Bit-identical for identical calls. Across batch compositions torch's CPU kernels evaluate
     sin/cos/atanh with SIMD code for the body of a tensor and scalar libm for its tail, which
     differ in the last ulp, so batched and one-by-one runs agree to round-off, not bit for bit."""
-    from tests.sim.scenes import random_states
     from rtg.sim import push
 
-    sim = Simulator(Scene(mixed_bodies()))
+    sim = Simulator(mixed_scene())
     gen = torch.Generator().manual_seed(5)
-    s = random_states(sim, 6, gen)
+    s = random_placements(sim, 6, gen)
     body = torch.tensor([1, 2, 3, 4, 5, 6])
     angle = torch.arange(6, dtype=f64) * math.pi / 4
     batched = push(sim, s, body, angle).state

@@ -14,7 +14,7 @@ from rtg.sim.terms.contact import contact_stencils
 from rtg.sim.terms.mollifier import friction_mollifier
 from rtg.sim.terms.two_point import friction_stencils, hinge_stencils
 
-from tests.sim.scenes import chain_scene, mixed_bodies
+from rtg.sim.scenes import hinged_chain, mixed_scene
 
 f64 = torch.float64
 
@@ -74,40 +74,37 @@ def _contact_setup():
     return vi, (start[0], vec[0], normal[0], valid[0])
 
 
+def _square_vs_triangle(x, order, project=False, kappa=1e3, d_hat=0.5):
+    """The four vertex stencils of a square (pose x[:3]) against a triangle (pose x[3:])."""
+    vi, edges = _contact_setup()
+    k = vi.shape[0]
+    return contact_stencils(x[:3].expand(k, 3), vi, x[3:].expand(k, 3), tuple(t.expand(k, *t.shape) for t in edges),
+                            kappa, d_hat**2, order=order, project=project)
+
+
 def test_contact_stencil_derivatives_match_torch_func():
     gen = torch.Generator().manual_seed(0)
-    vi, edges = _contact_setup()
-    kappa, d_hat = 1e3, 0.5  # a wide activation so that random configurations are in contact
-    pose_i, pose_j = _pair_configs(64, gen)
+    pose_i, pose_j = _pair_configs(64, gen)  # a wide activation d̂ puts random configurations in contact
     checked = 0
     for k in range(64):
         x = torch.cat([pose_i[k], pose_j[k]])
-
-        def energy(z):
-            v, _, _, _ = contact_stencils(z[None, :3], vi[None], torch.ones(1, 4, dtype=torch.bool), z[None, 3:],
-                                          tuple(t[None] for t in edges), kappa, d_hat**2, order=0)
-            return v[0]
-
-        val, g, h, cp = contact_stencils(x[None, :3], vi[None], torch.ones(1, 4, dtype=torch.bool), x[None, 3:],
-                                         tuple(t[None] for t in edges), kappa, d_hat**2, order=2, project=False)
-        if not torch.isfinite(val).all() or val.item() == 0:
+        energy = lambda z: _square_vs_triangle(z, order=0)[0].sum()  # noqa: E731
+        val, g, h, cp = _square_vs_triangle(x, order=2)
+        if not torch.isfinite(val).all() or val.sum().item() == 0:
             continue
         checked += 1
-        assert torch.allclose(g[0], jacrev(energy)(x), rtol=1e-8, atol=1e-8)
-        assert torch.allclose(h[0], hessian(energy)(x), rtol=1e-7, atol=1e-6)
-        assert torch.allclose(g[0], central_difference(energy, x)[0], rtol=1e-5, atol=1e-5)
+        assert torch.allclose(g.sum(0), jacrev(energy)(x), rtol=1e-8, atol=1e-8)
+        assert torch.allclose(h.sum(0), hessian(energy)(x), rtol=1e-7, atol=1e-6)
+        assert torch.allclose(g.sum(0), central_difference(energy, x)[0], rtol=1e-5, atol=1e-5)
     assert checked >= 20
 
 
 def test_projected_contact_hessian_is_psd_and_exact_one_is_not_always():
     gen = torch.Generator().manual_seed(1)
-    vi, edges = _contact_setup()
     pose_i, pose_j = _pair_configs(256, gen)
-    m = torch.ones(256, 4, dtype=torch.bool)
-    e = tuple(t[None].expand(256, *t.shape) for t in edges)
-    vi = vi[None].expand(256, 4, 2)
-    _, _, hp, _ = contact_stencils(pose_i, vi, m, pose_j, e, 1e3, 0.25, order=2, project=True)
-    _, _, he, _ = contact_stencils(pose_i, vi, m, pose_j, e, 1e3, 0.25, order=2, project=False)
+    x = torch.cat([pose_i, pose_j], -1)
+    hp = torch.stack([_square_vs_triangle(z, order=2, project=True)[2] for z in x])
+    he = torch.stack([_square_vs_triangle(z, order=2, project=False)[2] for z in x])
     assert torch.linalg.eigvalsh(hp).min() > -1e-8 * hp.abs().max()
     assert torch.linalg.eigvalsh(he).min() < 0
 
@@ -154,7 +151,7 @@ def test_body_terms_match_torch_func():
 
 def _contact_rich_problem(dynamic: bool, scene=None, seed=4):
     """A pusher pressed into a box that touches a second body, with a lagged contact state."""
-    sim = Simulator(scene or Scene(mixed_bodies()[:3]), mode="dynamic" if dynamic else "quasi_static",
+    sim = Simulator(scene or Scene(mixed_scene().bodies[:3]), mode="dynamic" if dynamic else "quasi_static",
                     damping=0.5 if dynamic else 1.0, contact_distance=0.05)
     gen = torch.Generator().manual_seed(seed)
     if scene is None:
@@ -187,7 +184,7 @@ def test_assembled_gradient_and_hessian_match_autodiff(dynamic):
 
 
 def test_hinged_chain_hessian_matches_autodiff():
-    sim, p1, p0, pm, control = _contact_rich_problem(False, chain_scene(3))
+    sim, p1, p0, pm, control = _contact_rich_problem(False, hinged_chain(3))
     problem = StepProblem(sim.tensors, sim.params, p0, pm, control)
     pairs = problem.active_pairs(p1, 0.0)
     ev = problem.evaluate(p1, pairs, order=2, project=False)

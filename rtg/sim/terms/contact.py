@@ -5,8 +5,8 @@ For a vertex ``v`` of body i, ``q`` is its position in the frame of body j and
 the distance to a convex set is C¹ outside it). The stencil energy is ``κ b(s)`` with ``b`` from
 :mod:`rtg.sim.terms.barrier`. In q-space ``∇s = 2 (q - q*)`` and ``∇²s`` is ``2 n nᵀ`` on an edge
 and ``2 I`` at a corner, so the stencil's value, gradient and Hessian are closed forms. The
-projected Hessian is the exact 6×6 pair Hessian (summed over the pair's vertices) with its
-negative eigenvalues clamped to 0, as IPC projects each contact stencil.
+projected Hessian is the exact 6×6 stencil Hessian with its negative eigenvalues clamped to 0,
+as IPC projects each contact stencil.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ __all__ = ["ClosestPoints", "closest_points", "contact_stencils"]
 
 
 class ClosestPoints(NamedTuple):
+    """Closest point on a convex body j to a point q given in the frame of j."""
+
     diff: torch.Tensor  # (..., 2) q - q*, in the frame of body j
     sq_dist: torch.Tensor  # (...,) |q - q*|²
     on_edge: torch.Tensor  # (...,) bool: q* lies inside an edge (else at a corner)
@@ -37,15 +39,14 @@ def closest_points(
     edge_normal: torch.Tensor,
     edge_valid: torch.Tensor,
 ) -> ClosestPoints:
-    """Closest points from points ``q (..., V, 2)`` to convex polygons with edges ``(..., E, 2)``.
+    """Closest points from points ``q (..., 2)`` to convex polygons with edges ``(..., E, 2)``.
 
     Degenerate (padding) edges, marked False in ``edge_valid``, are zero-length segments at a real
     vertex, so they never change the minimum; they are excluded from the inside test.
     """
-    qx, qy = q[..., :, None, 0], q[..., :, None, 1]  # (..., V, 1)
-    ax, ay = edge_start[..., None, :, 0], edge_start[..., None, :, 1]  # (..., 1, E)
-    ex, ey = edge_vec[..., None, :, 0], edge_vec[..., None, :, 1]
-    rx, ry = qx - ax, qy - ay  # (..., V, E)
+    ax, ay = edge_start[..., 0], edge_start[..., 1]  # (..., E)
+    ex, ey = edge_vec[..., 0], edge_vec[..., 1]
+    rx, ry = q[..., 0, None] - ax, q[..., 1, None] - ay
     len2 = (ex * ex + ey * ey).clamp_min(torch.finfo(q.dtype).tiny)
     t = ((rx * ex + ry * ey) / len2).clamp(0, 1)
     dx, dy = rx - t * ex, ry - t * ey
@@ -53,18 +54,14 @@ def closest_points(
     pick = lambda x: torch.gather(x, -1, k[..., None]).squeeze(-1)  # noqa: E731
     diff = torch.stack([pick(dx), pick(dy)], -1)
     t_k = pick(t)
-    normal = torch.gather(edge_normal, -2, k[..., None].expand(*k.shape, 2))
-    on_edge = (t_k > 0) & (t_k < 1)
-    height = rx * edge_normal[..., None, :, 0] + ry * edge_normal[..., None, :, 1]
-    height = torch.where(edge_valid[..., None, :], height, -torch.inf)
-    inside = height.amax(-1) < 0
-    return ClosestPoints(diff, s_min, on_edge, normal, inside, q - diff)
+    normal = torch.gather(edge_normal, -2, k[..., None, None].expand(*k.shape, 1, 2)).squeeze(-2)
+    height = torch.where(edge_valid, rx * edge_normal[..., 0] + ry * edge_normal[..., 1], -torch.inf)
+    return ClosestPoints(diff, s_min, (t_k > 0) & (t_k < 1), normal, height.amax(-1) < 0, q - diff)
 
 
 def contact_stencils(
     pose_i: torch.Tensor,
-    verts_i: torch.Tensor,
-    vmask_i: torch.Tensor,
+    vertex: torch.Tensor,
     pose_j: torch.Tensor,
     edges_j: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
     kappa: float,
@@ -73,43 +70,36 @@ def contact_stencils(
     order: int = 2,
     project: bool = True,
 ):
-    """Barrier energy of the vertices of body i against body j, for P ordered pairs at once.
+    """Barrier energy of S vertices of bodies i against bodies j, one stencil per vertex.
 
     Args:
-        pose_i, pose_j: ``(P, 3)`` poses.
-        verts_i: ``(P, V, 2)`` body-frame vertices of body i; ``vmask_i (P, V)`` marks real ones.
-        edges_j: ``(start, vec, normal, valid)`` of body j, each ``(P, E, ...)``, body frame.
+        pose_i, pose_j: ``(S, 3)`` poses.
+        vertex: ``(S, 2)`` body-frame vertex of body i.
+        edges_j: ``(start, vec, normal, valid)`` of body j, each ``(S, E, ...)``, body frame.
         kappa: barrier stiffness κ.
         s_hat: squared activation distance d̂².
         kind: barrier kind (``"ipc"`` or ``"log"``).
         order: 0 for the value only, 1 adds the gradient, 2 adds the Hessian.
-        project: PSD-project each pair's Hessian instead of returning the exact one.
+        project: PSD-project each stencil's Hessian instead of returning the exact one.
 
     Returns:
-        ``(value (P,), grad (P, 6) | None, hess (P, 6, 6) | None, closest)``; the value is +inf
-        for a pair with a vertex inside body j. ``closest`` holds the per-vertex closest points.
+        ``(value (S,), grad (S, 6) | None, hess (S, 6, 6) | None, closest)``; the value is +inf
+        for a vertex inside body j.
     """
-    v = verts_i
-    pi = pose_i[:, None, :].expand(*v.shape[:-1], 3)
-    pj = pose_j[:, None, :].expand(*v.shape[:-1], 3)
-    q, jac, curvature = relative_position(pi, v, pj)
+    q, jac, curvature = relative_position(pose_i, vertex, pose_j)
     cp = closest_points(q, *edges_j)
     s = cp.sq_dist.clamp_min(torch.finfo(q.dtype).tiny)
     b, b1, b2 = barrier(s, s_hat, kind)
-    w = vmask_i.to(q.dtype)
-    value = (kappa * b * w).sum(-1)
-    value = torch.where((cp.inside & vmask_i).any(-1), torch.full_like(value, torch.inf), value)
+    value = torch.where(cp.inside, torch.inf, kappa * b)
     if order == 0:
         return value, None, None, cp
-    g_q = (2 * kappa * b1 * w)[..., None] * cp.diff  # (P, V, 2)
-    grad = (jac.transpose(-1, -2) @ g_q[..., None]).squeeze(-1).sum(-2)
+    g_q = (2 * kappa * b1)[..., None] * cp.diff  # (S, 2)
+    grad = (jac.transpose(-1, -2) @ g_q[..., None]).squeeze(-1)
     if order == 1:
         return value, grad, None, cp
     eye = torch.eye(2, dtype=q.dtype, device=q.device)
     n = cp.normal
     h_s = torch.where(cp.on_edge[..., None, None], 2 * n[..., :, None] * n[..., None, :], 2 * eye)
-    h_q = (kappa * w)[..., None, None] * (
-        4 * b2[..., None, None] * cp.diff[..., :, None] * cp.diff[..., None, :] + b1[..., None, None] * h_s
-    )
-    hess = (jac.transpose(-1, -2) @ h_q @ jac + curvature(g_q)).sum(-3)
+    h_q = kappa * (4 * b2[..., None, None] * cp.diff[..., :, None] * cp.diff[..., None, :] + b1[..., None, None] * h_s)
+    hess = jac.transpose(-1, -2) @ h_q @ jac + curvature(g_q)
     return value, grad, psd_project(hess) if project else hess, cp

@@ -1,0 +1,102 @@
+"""Forward push benchmark: ms per env-action of ``rtg.sim.push`` versus pybox2d on the same pushes.
+
+Scene: the pusher and six mixed convex objects (``rtg.sim.mixed_scene``), random collision-free
+placements, random discrete push actions (object, one of 8 directions), stride 2.0, h sub-steps.
+Box2D: the same start states and the same pusher start points (our α rule), a kinematic pusher
+driven at constant speed for 1 s at 60 Hz, friction joints for table friction; timed per push
+with world construction excluded.
+
+Usage:
+    python bench/forward.py [--batches 1 16 64 256] [--substeps 10] [--repeats 3]
+
+Writes bench/results/forward.json next to this file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from rtg.sim import Simulator, mixed_scene, push, pusher_start, random_placements
+
+
+def random_actions(n: int, n_objects: int, gen: torch.Generator):
+    body = torch.randint(1, n_objects + 1, (n,), generator=gen)
+    angle = torch.randint(0, 8, (n,), generator=gen).to(torch.float64) * (2 * math.pi / 8)
+    return body, angle
+
+
+def time_ours(sim: Simulator, batch: int, substeps: int, repeats: int, gen: torch.Generator) -> dict:
+    state = random_placements(sim, batch, gen, half_width=3.2)
+    body, angle = random_actions(batch, sim.num_bodies - 1, gen)
+    push(sim, state, body, angle, substeps=substeps)  # warm-up
+    times, iters, conv = [], [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = push(sim, state, body, angle, substeps=substeps)
+        times.append(time.perf_counter() - t0)
+        iters.append(out.newton_iterations.double().mean().item() / substeps)
+        conv.append(out.converged.double().mean().item())
+    wall = statistics.median(times)
+    return {"batch": batch, "wall_s": wall, "ms_per_env_action": 1e3 * wall / batch,
+            "newton_iterations_per_substep": statistics.median(iters), "converged_fraction": min(conv),
+            "state": state, "body": body, "angle": angle}
+
+
+def time_box2d(sim: Simulator, state: torch.Tensor, body: torch.Tensor, angle: torch.Tensor, stride: float) -> dict | None:
+    try:
+        from rtg.sim.box2d import Box2DWorld
+    except ImportError:
+        return None
+    direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    start = pusher_start(sim, state, body, direction)
+    worlds = [Box2DWorld(sim.scene, state[k], friction=sim.friction) for k in range(state.shape[0])]
+    t0 = time.perf_counter()
+    for k, world in enumerate(worlds):
+        world.push(tuple(start[k].tolist()), tuple((stride * direction[k]).tolist()))
+    wall = time.perf_counter() - t0
+    return {"wall_s": wall, "ms_per_env_action": 1e3 * wall / state.shape[0]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64, 256])
+    parser.add_argument("--substeps", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "forward.json")
+    args = parser.parse_args()
+
+    sim = Simulator(mixed_scene(), device=args.device)
+    gen = torch.Generator().manual_seed(args.seed)
+    rows = []
+    print(f"{'batch':>6} {'ms/env-action':>14} {'newton it/substep':>18} {'converged':>10} {'box2d ms':>9} {'ours/box2d':>11}")
+    for batch in args.batches:
+        r = time_ours(sim, batch, args.substeps, args.repeats, gen)
+        b2 = time_box2d(sim, r.pop("state"), r.pop("body"), r.pop("angle"), 2.0)
+        r["box2d_ms_per_env_action"] = b2["ms_per_env_action"] if b2 else None
+        r["ratio_ours_over_box2d"] = r["ms_per_env_action"] / b2["ms_per_env_action"] if b2 else None
+        rows.append(r)
+        b2_ms = f"{r['box2d_ms_per_env_action']:9.3f}" if b2 else f"{'n/a':>9}"
+        ratio = f"{r['ratio_ours_over_box2d']:11.1f}" if b2 else f"{'n/a':>11}"
+        print(f"{batch:>6} {r['ms_per_env_action']:14.2f} {r['newton_iterations_per_substep']:18.2f} "
+              f"{r['converged_fraction']:10.3f} {b2_ms} {ratio}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {"command": "python bench/forward.py " + " ".join(
+                f"--{k} {' '.join(map(str, v)) if isinstance(v, list) else v}" for k, v in vars(args).items() if k != "out"),
+            "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+            "substeps": args.substeps, "stride": 2.0, "scene": "mixed_scene (pusher + 6 objects)"}
+    args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
