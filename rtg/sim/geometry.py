@@ -41,8 +41,8 @@ def transform_points(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
 
     Example:
         >>> import torch
-        >>> transform_points(torch.tensor([[1.0, 0.0]]), torch.tensor([0.0, 0.0, math.pi / 2])).round(decimals=6)
-        tensor([[0., 1.]])
+        >>> transform_points(torch.tensor([[1.0, 0.0]]), torch.tensor([2.0, 0.0, math.pi / 2])).round(decimals=6)
+        tensor([[2., 1.]])
     """
     rot = rotation(pose[..., 2])
     return points @ rot.transpose(-1, -2) + pose[..., None, :2]

@@ -29,15 +29,17 @@ def barrier(s: torch.Tensor, s_hat: float, kind: str = "ipc") -> tuple[torch.Ten
     Example:
         >>> import torch
         >>> b, d1, d2 = barrier(torch.tensor([0.5, 2.0]), s_hat=1.0)
-        >>> b.tolist()[1], d1.tolist()[1], d2.tolist()[1]   # inactive beyond s_hat
-        (0.0, 0.0, 0.0)
+        >>> [abs(t[1].item()) for t in (b, d1, d2)]   # inactive beyond s_hat
+        [0.0, 0.0, 0.0]
+        >>> bool(b[0] > 0 and d1[0] < 0 < d2[0])     # repulsive and convex inside
+        True
     """
     if kind == "ipc":
         active = s < s_hat
         r = torch.where(active, s, torch.full_like(s, s_hat)) / s_hat  # s / ŝ, 1 where inactive
         log_r = torch.log(r)
         ds = s_hat - torch.where(active, s, torch.full_like(s, s_hat))  # ŝ - s, 0 where inactive
-        value = -ds * ds * log_r
+        value = -ds * ds * log_r + 0.0  # + 0.0 turns -0.0 into 0.0 beyond the activation distance
         d1 = ds * (2 * log_r + 1 - 1 / r)
         d2 = (1 / r) * (1 / r + 2) - 2 * log_r - 3
         return value, d1, torch.where(active, d2, torch.zeros_like(d2))
