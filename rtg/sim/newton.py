@@ -1,11 +1,14 @@
-"""Batched projected Newton for the per-step minimisation of Ψ, intersection-free at every iterate.
+"""Batched Newton for the per-step minimisation of Ψ, with every iterate intersection-free.
 
-Each iteration: PSD-projected Newton direction (batched Cholesky), a trust region on the body
-displacement (which keeps the broad phase valid), a conservative-advancement bound on the step
-(no vertex can reach the body it faces along the linearly interpolated poses), then backtracking
-until Ψ decreases (Armijo). Convergence is scale-aware: the Newton step's largest vertex
-displacement ``|Δc| + r|Δθ|`` falls below ``tolerance`` (a length). Every batch element carries its
-own step size, iteration count, final gradient norm and converged flag.
+Each iteration: a Newton direction from the exact Hessian (batched Cholesky; an eigenvalue-fixed
+PSD projection where it is indefinite), a trust region on the body displacement (which keeps the
+broad phase valid), then backtracking until Ψ decreases (Armijo) and the candidate is feasible:
+no vertex inside a body (Ψ finite) and no pair overlapping under the exact separating-axis test.
+The trust region keeps a step small against the bodies (0.25 by default), which is what rules out
+tunnelling between two feasible iterates; it is not a continuous collision check.
+Convergence is scale-aware: the Newton step's largest vertex displacement ``|Δc| + r|Δθ|`` falls
+below ``tolerance`` (a length). Every batch element carries its own step size, iteration count,
+final gradient norm and converged flag.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from typing import NamedTuple
 
 import torch
 
-from rtg.sim.problem import ContactSet, Evaluation, StepProblem
+from rtg.sim.problem import Evaluation, StepProblem
 
 _HALVINGS_PER_BATCH = 8
 
@@ -37,10 +40,6 @@ class NewtonOptions:
             PSD (IPC's choice; with damping or inertia the sum is positive definite); or
             ``"exact"``: the exact Hessian of Ψ, replaced by its eigenvalue-clamped projection
             only where it is not positive definite.
-        ccd: bound every step by conservative advancement (no vertex can reach another body along
-            the interpolated poses; rigorous, but slow in sliding contact) instead of rejecting
-            steps whose end poses overlap (exact separating-axis test plus vertex-inside test).
-        ccd_safety: fraction of the current gap a vertex may travel in one iteration (``ccd``).
         max_line_search: backtracking halvings before an element is declared stalled.
     """
 
@@ -49,8 +48,6 @@ class NewtonOptions:
     max_step: float = 0.25
     max_rotation: float = 0.5
     hessian: str = "exact"
-    ccd: bool = False
-    ccd_safety: float = 0.9
     max_line_search: int = 40
 
     def __post_init__(self):
@@ -62,8 +59,6 @@ class NewtonOptions:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.hessian not in ("projected", "exact"):
             raise ValueError(f"hessian must be 'projected' or 'exact', got {self.hessian!r}")
-        if not 0 < self.ccd_safety < 1:
-            raise ValueError(f"ccd_safety must be in (0, 1), got {self.ccd_safety}")
 
 
 class NewtonInfo(NamedTuple):
@@ -105,8 +100,6 @@ def newton_solve(problem: StepProblem, p_init: torch.Tensor, options: NewtonOpti
         alpha = _trust_region(dx, options)
         reach = alpha * (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)  # farthest any vertex moves
         pairs = sub.active_pairs(q, 2 * reach)
-        if options.ccd:
-            alpha = alpha * _conservative_advancement(q, dx, pairs, sub.pair_distance(q, pairs), radius, options)
         q, accepted, ev = _line_search(sub, pairs, q, dx, alpha, ev, running, 2 * reach, project, options)
         p[idx] = q
         iterations[idx] += running.long()
@@ -116,7 +109,7 @@ def newton_solve(problem: StepProblem, p_init: torch.Tensor, options: NewtonOpti
         if not keep.all():
             rows = keep.nonzero(as_tuple=True)[0]
             idx, sub, q = idx[rows], sub.select(rows), q[rows]
-            ev = Evaluation(ev.value[rows], ev.grad[rows], ev.hess[rows], ev.pair_distance)
+            ev = Evaluation(ev.value[rows], ev.grad[rows], ev.hess[rows])
     return p, NewtonInfo(iterations, grad_norm, converged)
 
 
@@ -172,35 +165,12 @@ def _trust_region(dx: torch.Tensor, options: NewtonOptions) -> torch.Tensor:
     return torch.minimum(options.max_step / lin.clamp_min(tiny), options.max_rotation / rot.clamp_min(tiny)).clamp(max=1.0)
 
 
-def _conservative_advancement(p, dx, pairs: ContactSet, distance, radius, options: NewtonOptions) -> torch.Tensor:
-    """Largest step fraction along ``dx`` for which no active pair can come into contact.
-
-    The vertices of body i, seen in the frame of body j, travel at most
-    ``|Δc_ij|(1 + |Δθ_j|) + r_i|Δθ_i - Δθ_j| + |Δθ_j||c_ij|`` along the interpolated poses; the
-    polygons cannot touch while that stays below their current distance (for convex polygons the
-    distance is the smallest vertex-to-polygon distance, both ways).
-    """
-    alpha = torch.ones(p.shape[0], dtype=p.dtype, device=p.device)
-    if pairs.pair_b.numel() == 0:
-        return alpha
-    b = pairs.pair_b
-    for i, j in ((pairs.pair_i, pairs.pair_j), (pairs.pair_j, pairs.pair_i)):
-        dci = dx[b, i, :2] - dx[b, j, :2]
-        dth_i, dth_j = dx[b, i, 2], dx[b, j, 2]
-        cij = (p[b, i, :2] - p[b, j, :2]).norm(dim=-1)
-        travel = dci.norm(dim=-1) * (1 + dth_j.abs()) + radius[i] * (dth_i - dth_j).abs() + dth_j.abs() * cij
-        frac = (options.ccd_safety * distance / travel.clamp_min(torch.finfo(p.dtype).tiny)).clamp(max=1.0)
-        alpha = alpha.scatter_reduce(0, b, frac, reduce="amin")
-    return alpha
-
-
 def _line_search(problem, pairs, p, dx, alpha, ev, running, margin, project, options: NewtonOptions):
     """Backtracking on Ψ (Armijo, c = 1e-4) and feasibility.
 
     The full step is tried for the whole batch with the value, gradient and Hessian evaluated at
     once, so that an accepted step already carries the next Newton iteration's derivatives. The
-    elements that reject it try further halvings several at a time in one batched evaluation of Ψ
-    alone, and are then re-evaluated at their accepted poses.
+    elements that reject it try further halvings several at a time in one batched evaluation.
 
     Returns:
         The poses, per-element success flags and the evaluation at the returned poses (rows of
@@ -212,7 +182,7 @@ def _line_search(problem, pairs, p, dx, alpha, ev, running, margin, project, opt
 
     def acceptable(prob, prs, cand, trial, a, v, sl, nz):
         ok = torch.isfinite(trial) & (trial <= v + 1e-4 * a * sl + nz)
-        if not options.ccd and ok.any():
+        if ok.any():
             ok &= ~prob.overlapping(cand, prs)
         return ok
 
@@ -224,7 +194,7 @@ def _line_search(problem, pairs, p, dx, alpha, ev, running, margin, project, opt
     if not pending.any():
         return p, running, trial
     accepted = running & ~pending
-    retry = pending.clone()
+    value_out, grad_out, hess_out = trial.value.clone(), trial.grad.clone(), trial.hess.clone()
     tried = 0
     while pending.any() and tried < options.max_line_search:
         idx = pending.nonzero(as_tuple=True)[0]
@@ -235,20 +205,14 @@ def _line_search(problem, pairs, p, dx, alpha, ev, running, margin, project, opt
         sub = problem.select(rep)
         cand = p[rep] + a[:, None, None] * dx[rep]
         prs = sub.active_pairs(p[rep], margin[rep])
-        ok_k = acceptable(sub, prs, cand, sub.evaluate(cand, prs, order=0).value, a, value[rep], slope[rep], noise[rep])
-        ok_k = ok_k.reshape(k, idx.numel())
+        ev_k = sub.evaluate(cand, prs, order=2, project=project)
+        ok_k = acceptable(sub, prs, cand, ev_k.value, a, value[rep], slope[rep], noise[rep]).reshape(k, idx.numel())
         found = ok_k.any(0)
-        first = ok_k.float().argmax(0)  # the largest acceptable step
-        chosen = cand.reshape(k, idx.numel(), *p.shape[1:])[first, torch.arange(idx.numel(), device=p.device)]
-        p[idx] = torch.where(found[:, None, None], chosen, p[idx])
-        accepted[idx] = found
-        pending[idx] = ~found
+        row = ok_k.float().argmax(0) * idx.numel() + torch.arange(idx.numel(), device=p.device)  # largest step
+        win, got = row[found], idx[found]
+        p[got] = cand[win]
+        value_out[got], grad_out[got], hess_out[got] = ev_k.value[win], ev_k.grad[win], ev_k.hess[win]
+        accepted[got] = True
+        pending[got] = False
         tried += k
-    redo = (retry & accepted).nonzero(as_tuple=True)[0]
-    if redo.numel():
-        sub = problem.select(redo)
-        fresh = sub.evaluate(p[redo], sub.active_pairs(p[redo], 0.0), order=2, project=project)
-        value, grad, hess = trial.value.clone(), trial.grad.clone(), trial.hess.clone()
-        value[redo], grad[redo], hess[redo] = fresh.value, fresh.grad, fresh.hess
-        trial = Evaluation(value, grad, hess, trial.pair_distance)
-    return p, accepted, trial
+    return p, accepted, Evaluation(value_out, grad_out, hess_out)

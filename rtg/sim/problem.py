@@ -53,7 +53,6 @@ class ContactSet(NamedTuple):
     pair_i: torch.Tensor  # (P,) body indices, i < j
     pair_j: torch.Tensor
     pair_index: torch.Tensor  # (P,) index into the scene's collision_pairs
-    reach: torch.Tensor  # (P,) d̂ + margin: a lower bound on the distance of pairs with no stencil
     b: torch.Tensor  # (S,) batch element of each vertex stencil
     i: torch.Tensor  # (S,) body owning the vertex
     j: torch.Tensor  # (S,) body it may touch
@@ -78,7 +77,6 @@ class Evaluation(NamedTuple):
     value: torch.Tensor  # (B,)
     grad: torch.Tensor | None  # (B, 3N)
     hess: torch.Tensor | None  # (B, 3N, 3N)
-    pair_distance: torch.Tensor  # (P,) distance of each pair of the contact set (capped at its reach)
 
 
 def edge_data(vertices: torch.Tensor):
@@ -139,7 +137,7 @@ class StepProblem:
         to_centre = (world - p[ob, oj, None, :2]).norm(dim=-1) - sc.radius[oj, None]
         k, v = ((to_centre < reach[ob, None]) & sc.vertex_mask[oi]).nonzero(as_tuple=True)
         pair = torch.arange(n_pairs, device=p.device).repeat(2)
-        return ContactSet(pb, pi, pj, pk, reach[pb], ob[k], oi[k], oj[k], v, pair[k])
+        return ContactSet(pb, pi, pj, pk, ob[k], oi[k], oj[k], v, pair[k])
 
     def evaluate(self, p: torch.Tensor, pairs: ContactSet, order: int = 2, project: bool = True) -> Evaluation:
         """Ψ at ``p (B, N, 3)`` (+inf where a vertex is inside a body) and its derivatives.
@@ -162,7 +160,7 @@ class StepProblem:
         if order >= 2:
             hess = torch.diag_embed(sum(t[2] for t in body_terms).reshape(B, 3 * N))
 
-        value, grad, hess, dist = self._add_contacts(p, pairs, value, grad, hess, order, project)
+        value, grad, hess = self._add_contacts(p, pairs, value, grad, hess, order, project)
         fr = self.friction
         if fr.b.numel():
             f = friction_stencils(
@@ -177,11 +175,7 @@ class StepProblem:
                 prm.joint_stiffness, order, project,
             )
             value, grad, hess = self._scatter(value, grad, hess, (hv, hg, hh), jb, ja, jc)
-        return Evaluation(value, grad, hess, dist)
-
-    def pair_distance(self, p: torch.Tensor, pairs: ContactSet) -> torch.Tensor:
-        """Exact distance ``(P_active,)`` between the polygons of each pair in ``pairs`` at ``p``."""
-        return self._add_contacts(p, pairs, p.new_zeros(self.batch), None, None, 0, True)[3]
+        return Evaluation(value, grad, hess)
 
     def overlapping(self, p: torch.Tensor, pairs: ContactSet) -> torch.Tensor:
         """``(B,)`` True where some pair of the contact set overlaps at ``p`` (separating axes)."""
@@ -223,11 +217,9 @@ class StepProblem:
 
     def _add_contacts(self, p, pairs: ContactSet, value, grad, hess, order, project):
         if pairs.b.numel() == 0:
-            return value, grad, hess, pairs.reach
-        cv, cg, ch, cp = self._contact_eval(p, pairs, order, project)
-        dist = pairs.reach.scatter_reduce(0, pairs.pair, cp.sq_dist.sqrt(), reduce="amin")
-        value, grad, hess = self._scatter(value, grad, hess, (cv, cg, ch), pairs.b, pairs.i, pairs.j)
-        return value, grad, hess, dist
+            return value, grad, hess
+        cv, cg, ch, _ = self._contact_eval(p, pairs, order, project)
+        return self._scatter(value, grad, hess, (cv, cg, ch), pairs.b, pairs.i, pairs.j)
 
     def _scatter(self, value, grad, hess, terms, b, i, j):
         """Add pair-stencil values ``(S,)``, gradients ``(S, 6)``, Hessians ``(S, 6, 6)`` into the scene."""

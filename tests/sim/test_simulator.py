@@ -121,3 +121,33 @@ def test_identical_inputs_give_bit_identical_outputs_and_batching_changes_only_t
     alone = [push(sim, s[k], body[k], angle[k]) for k in range(6)]
     assert torch.allclose(batched, torch.stack([a.state for a in alone]), rtol=0, atol=1e-11)
     assert torch.equal(push(sim, s, body, angle).newton_iterations, torch.stack([a.newton_iterations for a in alone]))
+
+
+@pytest.mark.parametrize(
+    "options",
+    [dict(barrier="log"), dict(newton=NewtonOptions(hessian="projected"))],
+    ids=["log-barrier", "projected-hessian"],
+)
+def test_solver_variants_push_without_overlap(options):
+    from rtg.sim import push
+
+    sim = Simulator(mixed_scene(), **options)
+    gen = torch.Generator().manual_seed(7)
+    s = random_placements(sim, 8, gen, half_width=2.6)
+    body = torch.randint(1, 7, (8,), generator=gen)
+    angle = torch.randint(0, 8, (8,), generator=gen).to(f64) * math.pi / 4
+    out = push(sim, s, body, angle)
+    assert torch.isfinite(out.state).all() and not overlapping_pairs(sim, out.state).any()
+    assert out.converged.all()
+    moved = (out.state[torch.arange(8), body, :2] - s[torch.arange(8), body, :2]).norm(dim=-1)
+    assert (moved > 0.3).float().mean() > 0.5  # most pushes move their object
+
+
+def test_log_barrier_acts_at_any_distance_and_ipc_barrier_does_not():
+    scene = Scene(mixed_scene().bodies[:3])
+    p0 = torch.tensor([[[-20.0, 0.0, 0.0], [0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]], dtype=f64)
+    zero = torch.zeros(1, 3, dtype=f64)
+    far_ipc = Simulator(scene).residual(p0, p0, p0, zero)
+    far_log = Simulator(scene, barrier="log").residual(p0, p0, p0, zero)
+    assert torch.count_nonzero(far_ipc) == 0
+    assert far_log[0, 3] > 0 and far_log[0, 6] < 0  # bodies 1 and 2 are pushed apart
