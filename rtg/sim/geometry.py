@@ -75,6 +75,7 @@ class Polygon:
     mass: float = field(init=False)
     moment: float = field(init=False)
     radius: float = field(init=False)
+    inradius: float = field(init=False)
 
     def __init__(self, vertices, density: float = 1.0):
         v = torch.as_tensor(vertices, dtype=torch.float64).detach().clone()
@@ -112,6 +113,8 @@ class Polygon:
         object.__setattr__(self, "mass", float(mass))
         object.__setattr__(self, "moment", float(moment))
         object.__setattr__(self, "radius", float(local.norm(dim=1).max()))
+        normals = torch.stack([edges[:, 1], -edges[:, 0]], 1) / edges.norm(dim=1, keepdim=True)
+        object.__setattr__(self, "inradius", float((normals * local).sum(1).min()))  # centroid to nearest edge
 
     @property
     def num_vertices(self) -> int:

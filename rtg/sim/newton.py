@@ -1,11 +1,12 @@
 """Batched Newton for the per-step minimisation of Ψ, with every iterate intersection-free.
 
 Each iteration: a Newton direction from the exact Hessian (batched Cholesky; an eigenvalue-fixed
-PSD projection where it is indefinite), a trust region on the body displacement (which keeps the
-broad phase valid), then backtracking until Ψ decreases (Armijo) and the candidate is feasible:
-no vertex inside a body (Ψ finite) and no pair overlapping under the exact separating-axis test.
-The trust region keeps a step small against the bodies (0.25 by default), which is what rules out
-tunnelling between two feasible iterates; it is not a continuous collision check.
+PSD projection where it is indefinite), a trust region on the vertex displacement (which keeps
+the broad phase valid), then backtracking until Ψ decreases (Armijo) with no vertex inside a body
+(Ψ is +inf there) and no pair overlapping under the exact separating-axis test: the vertex
+barrier alone misses two corners slipping past each other within one step, whose edges then
+cross with no vertex inside either body. The trust region caps a vertex's travel per iteration
+at half the thinnest body's inradius, so no vertex can pass through a body between two iterates.
 Convergence is scale-aware: the Newton step's largest vertex displacement ``|Δc| + r|Δθ|`` falls
 below ``tolerance`` (a length). Every batch element carries its own step size, iteration count,
 final gradient norm and converged flag.
@@ -33,8 +34,9 @@ class NewtonOptions:
         max_iterations: iteration cap; elements that hit it come back with ``converged=False``.
         tolerance: convergence threshold on the largest vertex displacement of a Newton step
             (length units; raised to ``1e-5`` in float32).
-        max_step: trust region on each body's translation per iteration; the broad phase keeps
-            pairs within ``2 * max_step`` of contact.
+        max_step: trust region on every vertex's displacement per iteration, further capped at
+            half the smallest body inradius so that no vertex can pass through a body between
+            two iterates.
         max_rotation: trust region on each body's rotation per iteration (radians).
         hessian: ``"projected"``: each contact, friction and hinge stencil Hessian projected to
             PSD (IPC's choice; with damping or inertia the sum is positive definite); or
@@ -45,7 +47,7 @@ class NewtonOptions:
 
     max_iterations: int = 100
     tolerance: float = 1e-9
-    max_step: float = 0.25
+    max_step: float = 0.2
     max_rotation: float = 0.5
     hessian: str = "exact"
     max_line_search: int = 40
@@ -79,6 +81,7 @@ def newton_solve(problem: StepProblem, p_init: torch.Tensor, options: NewtonOpti
     p = p_init.clone()
     B = p.shape[0]
     radius = problem.scene.radius
+    max_travel = min(options.max_step, 0.5 * float(problem.scene.inradius.min()))
     project = options.hessian == "projected"
     tol = options.tolerance if p.dtype == torch.float64 else max(options.tolerance, 1e-5)
     iterations = torch.zeros(B, dtype=torch.long, device=p.device)
@@ -97,8 +100,10 @@ def newton_solve(problem: StepProblem, p_init: torch.Tensor, options: NewtonOpti
         if it == options.max_iterations or not running.any():
             break
         dx = torch.where(running[:, None, None], dx, torch.zeros_like(dx))
-        alpha = _trust_region(dx, options)
-        reach = alpha * (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)  # farthest any vertex moves
+        travel = (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)  # farthest any vertex moves
+        alpha = torch.minimum(max_travel / travel.clamp_min(torch.finfo(p.dtype).tiny),
+                              options.max_rotation / dx[..., 2].abs().amax(-1).clamp_min(torch.finfo(p.dtype).tiny)).clamp(max=1.0)
+        reach = alpha * travel
         pairs = sub.active_pairs(q, 2 * reach)
         q, accepted, ev = _line_search(sub, pairs, q, dx, alpha, ev, running, 2 * reach, project, options)
         p[idx] = q
@@ -156,13 +161,6 @@ def _newton_direction(hess: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
         proj = (evecs.transpose(-1, -2) @ -grad[bad][..., None]).squeeze(-1) / evals
         dx[bad] = (evecs @ proj[..., None]).squeeze(-1)
     return dx
-
-
-def _trust_region(dx: torch.Tensor, options: NewtonOptions) -> torch.Tensor:
-    lin = dx[..., :2].norm(dim=-1).amax(-1)
-    rot = dx[..., 2].abs().amax(-1)
-    tiny = torch.finfo(dx.dtype).tiny
-    return torch.minimum(options.max_step / lin.clamp_min(tiny), options.max_rotation / rot.clamp_min(tiny)).clamp(max=1.0)
 
 
 def _line_search(problem, pairs, p, dx, alpha, ev, running, margin, project, options: NewtonOptions):

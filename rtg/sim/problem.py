@@ -178,12 +178,17 @@ class StepProblem:
         return Evaluation(value, grad, hess)
 
     def overlapping(self, p: torch.Tensor, pairs: ContactSet) -> torch.Tensor:
-        """``(B,)`` True where some pair of the contact set overlaps at ``p`` (separating axes)."""
+        """``(B,)`` True where some pair of the contact set overlaps at ``p`` (separating axes).
+
+        Only pairs whose bounding circles intersect at ``p`` are tested (the others cannot overlap).
+        """
         hit = torch.zeros(self.batch, dtype=torch.bool, device=p.device)
-        if pairs.pair_b.numel() == 0:
-            return hit
-        b, i, j = pairs.pair_b, pairs.pair_i, pairs.pair_j
         sc = self.scene
+        b, i, j = pairs.pair_b, pairs.pair_i, pairs.pair_j
+        near = (p[b, i, :2] - p[b, j, :2]).norm(dim=-1) < sc.radius[i] + sc.radius[j]
+        if not near.any():
+            return hit
+        b, i, j = b[near], i[near], j[near]
         wi = transform_points(sc.vertices[i], p[b, i])
         wj = transform_points(sc.vertices[j], p[b, j])
         pair_hit = polygons_overlap(wi, sc.vertex_mask[i], wj, sc.vertex_mask[j])

@@ -150,7 +150,8 @@ def drive_pusher(
     """Place the pusher at ``start (..., 2)`` and drive it by ``displacement (..., 2)``.
 
     The continuous action (x, y, Δx, Δy) of the TD3 variant is exactly this call. Where the start
-    overlaps a body the push is invalid and the state is returned unchanged.
+    overlaps a body the push is invalid: nothing is simulated and the state is returned unchanged
+    (``valid`` False, ``converged`` False).
     """
     if int(substeps) != substeps or substeps < 1:
         raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
@@ -162,18 +163,20 @@ def drive_pusher(
     disp = displacement.reshape(-1, 2).to(s)
     s[:, 0, :2], s[:, 0, 2:] = start, 0.0
     valid = ~_pusher_overlaps(sim, s)
-    s = torch.where(valid[:, None, None], s, state.reshape(-1, n, 6))
     iterations = torch.zeros(s.shape[0], dtype=torch.long, device=s.device)
-    converged = torch.ones(s.shape[0], dtype=torch.bool, device=s.device)
-    zeros = torch.zeros_like(start[:, :1])
-    for k in range(1, substeps + 1):
-        target = torch.cat([start + (k / substeps) * disp, zeros], -1)
-        control = torch.where(valid[:, None], tracking_control(sim, s, target), torch.zeros_like(target))
-        s, info = sim.step(s, control, return_info=True)
-        iterations += info.iterations
-        converged &= info.converged
+    converged = valid.clone()
+    rows = valid.nonzero(as_tuple=True)[0]
+    x, x_start, x_disp = s[rows], start[rows], disp[rows]
+    zeros = torch.zeros_like(x_start[:, :1])
+    for k in range(1, substeps + 1 if rows.numel() else 1):
+        target = torch.cat([x_start + (k / substeps) * x_disp, zeros], -1)
+        x, info = sim.step(x, tracking_control(sim, x, target), return_info=True)
+        iterations[rows] += info.iterations
+        converged[rows] &= info.converged
     if sim.mode == "quasi_static":
-        s = torch.cat([s[..., :3], torch.zeros_like(s[..., 3:])], -1)
+        x = torch.cat([x[..., :3], torch.zeros_like(x[..., 3:])], -1)
+    s = state.reshape(-1, n, 6).clone()
+    s[rows] = x
     return PushResult(s.reshape(*lead, n, 6), start.reshape(*lead, 2), valid.reshape(lead),
                       iterations.reshape(lead), converged.reshape(lead))
 

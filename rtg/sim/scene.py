@@ -44,6 +44,7 @@ class SceneTensors(NamedTuple):
     mass: torch.Tensor  # (N,)
     moment: torch.Tensor  # (N,) polar moment about the centroid
     radius: torch.Tensor  # (N,) circumradius about the centroid
+    inradius: torch.Tensor  # (N,) distance from the centroid to the nearest edge
     collision_pairs: torch.Tensor  # (P, 2) long, i < j
     pair_friction: torch.Tensor  # (P,) friction coefficient of each collision pair
     joint_bodies: torch.Tensor  # (J, 2) long
@@ -103,6 +104,7 @@ class Scene:
         self.mass = torch.tensor([b.mass for b in bodies], dtype=torch.float64)
         self.moment = torch.tensor([b.moment for b in bodies], dtype=torch.float64)
         self.radius = torch.tensor([b.radius for b in bodies], dtype=torch.float64)
+        self.inradius = torch.tensor([b.inradius for b in bodies], dtype=torch.float64)
 
         jointed = set()
         anchors = []
@@ -146,6 +148,7 @@ class Scene:
             mass=f(self.mass),
             moment=f(self.moment),
             radius=f(self.radius),
+            inradius=f(self.inradius),
             collision_pairs=self.collision_pairs.to(device),
             pair_friction=mu.to(device),
             joint_bodies=self.joint_bodies.to(device),

@@ -130,13 +130,21 @@ class Simulator:
         kept in ``self.last_info``.
 
         Raises:
-            ValueError: for wrong shapes or non-finite inputs.
+            ValueError: for wrong shapes, non-finite inputs or a state whose bodies overlap.
+            RuntimeError: if a returned state had overlapping bodies (checked by separating axes
+                on every step; the solver's invariants rule it out).
         """
         state, control, lead = self._check(state, control)
         p0 = state[..., :3]
         pm = p0 - self.dt * state[..., 3:]
         problem = StepProblem(self.tensors, self.params, p0, pm, control)
+        bad = problem.overlapping(p0, problem.active_pairs(p0, 0.0))
+        if bad.any():
+            raise ValueError(f"state has overlapping bodies in batch elements {bad.nonzero().flatten().tolist()}")
         p1, info = newton_solve(problem, feasible_start(problem, p0, 2 * p0 - pm), self.newton)
+        bad = problem.overlapping(p1, problem.active_pairs(p1, 0.0))
+        if bad.any():  # every iterate is feasible by construction: this would be a bug, never hidden
+            raise RuntimeError(f"Newton returned overlapping bodies in batch elements {bad.nonzero().flatten().tolist()}")
         nxt = torch.cat([p1, (p1 - p0) / self.dt], -1).reshape(*lead, self.num_bodies, 6)
         self.last_info = info
         return (nxt, info) if return_info else nxt

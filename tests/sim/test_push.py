@@ -59,9 +59,14 @@ def test_placement_is_the_largest_negative_alpha_with_clearance():
 
 def test_invalid_start_leaves_state_unchanged():
     sim = Simulator(Scene(mixed_scene().bodies[:2]))
-    s = torch.zeros(2, 6, dtype=f64)
-    out = drive_pusher(sim, s, torch.tensor([0.1, 0.0], dtype=f64), torch.tensor([1.0, 0.0], dtype=f64))
-    assert not out.valid and torch.equal(out.state, s)
+    s = torch.zeros(2, 2, 6, dtype=f64)
+    s[:, 0, 0] = -5.0
+    starts = torch.tensor([[0.1, 0.0], [-2.0, 0.0]], dtype=f64)  # inside the box, clear of it
+    out = drive_pusher(sim, s, starts, torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=f64))
+    assert out.valid.tolist() == [False, True] and out.converged.tolist() == [False, True]
+    assert torch.equal(out.state[0], s[0]) and out.state[1, 0, 0] > -1.5
+    with pytest.raises(ValueError, match="overlapping bodies"):
+        sim.step(torch.zeros(2, 6, dtype=f64), torch.zeros(3, dtype=f64))
     with pytest.raises(ValueError, match="body must be in 1..1"):
         push(sim, s, torch.tensor(0), torch.tensor(0.0))
     with pytest.raises(ValueError, match="substeps"):
