@@ -71,6 +71,43 @@ class NewtonInfo(NamedTuple):
     converged: torch.Tensor  # (B,) bool
 
 
+class IterationResult(NamedTuple):
+    """One Newton iteration over the rows of a problem."""
+
+    q: torch.Tensor  # (R, N, 3) poses after the iteration
+    ev: Evaluation  # Ψ and its derivatives at q (stale on failed rows)
+    converged: torch.Tensor  # (R,) the Newton step was below tolerance (q unchanged)
+    stepped: torch.Tensor  # (R,) a step was attempted (counts as an iteration)
+    failed: torch.Tensor  # (R,) the line search found no acceptable step (q unchanged)
+    grad_norm: torch.Tensor  # (R,) ∞-norm of ∇Ψ at the iteration's start
+
+
+def newton_iteration(problem: StepProblem, q: torch.Tensor, ev: Evaluation, options: NewtonOptions,
+                     step: bool = True) -> IterationResult:
+    """Test convergence at ``q`` (with ``ev`` its evaluation) and, where needed and ``step``, take
+    one safeguarded Newton step. Rows are independent; the caller decides which continue."""
+    radius = problem.scene.radius
+    tiny = torch.finfo(q.dtype).tiny
+    tol = options.tolerance if q.dtype == torch.float64 else max(options.tolerance, 1e-5)
+    grad_norm = ev.grad.abs().amax(-1)
+    dx = _newton_direction(ev.hess, ev.grad).reshape(q.shape)
+    disp = (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)
+    running = (disp > tol) & step
+    converged = disp <= tol
+    if not running.any():
+        return IterationResult(q, ev, converged, running, torch.zeros_like(running), grad_norm)
+    dx = torch.where(running[:, None, None], dx, torch.zeros_like(dx))
+    max_travel = min(options.max_step, 0.5 * float(problem.scene.inradius.min()))
+    travel = torch.where(running, disp, torch.zeros_like(disp))  # farthest any vertex moves
+    alpha = torch.minimum(max_travel / travel.clamp_min(tiny),
+                          options.max_rotation / dx[..., 2].abs().amax(-1).clamp_min(tiny)).clamp(max=1.0)
+    reach = alpha * travel
+    pairs = problem.active_pairs(q, 2 * reach)
+    project = options.hessian == "projected"
+    q, accepted, ev = _line_search(problem, pairs, q, dx, alpha, ev, running, 2 * reach, project, options)
+    return IterationResult(q, ev, converged, running, running & ~accepted, grad_norm)
+
+
 def newton_solve(problem: StepProblem, p_init: torch.Tensor, options: NewtonOptions) -> tuple[torch.Tensor, NewtonInfo]:
     """Minimise ``problem``'s Ψ from the feasible start ``p_init (B, N, 3)``.
 
@@ -80,41 +117,22 @@ def newton_solve(problem: StepProblem, p_init: torch.Tensor, options: NewtonOpti
     """
     p = p_init.clone()
     B = p.shape[0]
-    radius = problem.scene.radius
-    max_travel = min(options.max_step, 0.5 * float(problem.scene.inradius.min()))
-    project = options.hessian == "projected"
-    tol = options.tolerance if p.dtype == torch.float64 else max(options.tolerance, 1e-5)
     iterations = torch.zeros(B, dtype=torch.long, device=p.device)
     converged = torch.zeros(B, dtype=torch.bool, device=p.device)
     grad_norm = torch.zeros(B, dtype=p.dtype, device=p.device)
     idx = torch.arange(B, device=p.device)  # the elements still iterating
-    sub = problem
-    q = p.clone()
-    ev = sub.evaluate(q, sub.active_pairs(q, 0.0), order=2, project=project)
+    sub, q = problem, p.clone()
+    ev = sub.evaluate(q, sub.active_pairs(q, 0.0), order=2, project=options.hessian == "projected")
     for it in range(options.max_iterations + 1):
-        grad_norm[idx] = ev.grad.abs().amax(-1)
-        dx = _newton_direction(ev.hess, ev.grad).reshape(q.shape)
-        disp = (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)
-        running = disp > tol
-        converged[idx[~running]] = True
-        if it == options.max_iterations or not running.any():
-            break
-        dx = torch.where(running[:, None, None], dx, torch.zeros_like(dx))
-        travel = (dx[..., :2].norm(dim=-1) + radius * dx[..., 2].abs()).amax(-1)  # farthest any vertex moves
-        alpha = torch.minimum(max_travel / travel.clamp_min(torch.finfo(p.dtype).tiny),
-                              options.max_rotation / dx[..., 2].abs().amax(-1).clamp_min(torch.finfo(p.dtype).tiny)).clamp(max=1.0)
-        reach = alpha * travel
-        pairs = sub.active_pairs(q, 2 * reach)
-        q, accepted, ev = _line_search(sub, pairs, q, dx, alpha, ev, running, 2 * reach, project, options)
-        p[idx] = q
-        iterations[idx] += running.long()
-        keep = running & accepted
+        r = newton_iteration(sub, q, ev, options, step=it < options.max_iterations)
+        grad_norm[idx], p[idx] = r.grad_norm, r.q
+        converged[idx[r.converged]] = True
+        iterations[idx] += r.stepped.long()
+        keep = r.stepped & ~r.failed
         if not keep.any():
             break
-        if not keep.all():
-            rows = keep.nonzero(as_tuple=True)[0]
-            idx, sub, q = idx[rows], sub.select(rows), q[rows]
-            ev = Evaluation(ev.value[rows], ev.grad[rows], ev.hess[rows])
+        rows = keep.nonzero(as_tuple=True)[0]
+        idx, sub, q, ev = idx[rows], sub.select(rows), r.q[rows], r.ev.rows(rows)
     return p, NewtonInfo(iterations, grad_norm, converged)
 
 

@@ -74,9 +74,14 @@ class FrictionStencils(NamedTuple):
 
 
 class Evaluation(NamedTuple):
+    """Ψ and its derivatives at a batch of poses."""
+
     value: torch.Tensor  # (B,)
     grad: torch.Tensor | None  # (B, 3N)
     hess: torch.Tensor | None  # (B, 3N, 3N)
+
+    def rows(self, index: torch.Tensor) -> "Evaluation":
+        return Evaluation(*(None if t is None else t[index] for t in self))
 
 
 def edge_data(vertices: torch.Tensor):

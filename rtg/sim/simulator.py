@@ -135,19 +135,37 @@ class Simulator:
                 on every step; the solver's invariants rule it out).
         """
         state, control, lead = self._check(state, control)
+        problem, p_init = self.begin_step(state, control)
+        p1, info = newton_solve(problem, p_init, self.newton)
+        nxt = self.end_step(problem, p1).reshape(*lead, self.num_bodies, 6)
+        self.last_info = info
+        return (nxt, info) if return_info else nxt
+
+    def begin_step(self, state: torch.Tensor, control: torch.Tensor) -> tuple[StepProblem, torch.Tensor]:
+        """The step problem for flat ``state (B, N, 6)``, ``control (B, 3)`` and a feasible Newton start.
+
+        Raises:
+            ValueError: if bodies overlap in ``state``.
+        """
         p0 = state[..., :3]
         pm = p0 - self.dt * state[..., 3:]
         problem = StepProblem(self.tensors, self.params, p0, pm, control)
         bad = problem.overlapping(p0, problem.active_pairs(p0, 0.0))
         if bad.any():
             raise ValueError(f"state has overlapping bodies in batch elements {bad.nonzero().flatten().tolist()}")
-        p1, info = newton_solve(problem, feasible_start(problem, p0, 2 * p0 - pm), self.newton)
-        bad = problem.overlapping(p1, problem.active_pairs(p1, 0.0))
-        if bad.any():  # every iterate is feasible by construction: this would be a bug, never hidden
+        return problem, feasible_start(problem, p0, 2 * p0 - pm)
+
+    def end_step(self, problem: StepProblem, p_next: torch.Tensor) -> torch.Tensor:
+        """The next state ``(B, N, 6)`` from solved poses, after an exact overlap check.
+
+        Raises:
+            RuntimeError: if bodies overlap (every Newton iterate is feasible by construction, so
+                this would be a bug; it is never hidden).
+        """
+        bad = problem.overlapping(p_next, problem.active_pairs(p_next, 0.0))
+        if bad.any():
             raise RuntimeError(f"Newton returned overlapping bodies in batch elements {bad.nonzero().flatten().tolist()}")
-        nxt = torch.cat([p1, (p1 - p0) / self.dt], -1).reshape(*lead, self.num_bodies, 6)
-        self.last_info = info
-        return (nxt, info) if return_info else nxt
+        return torch.cat([p_next, (p_next - problem.p0) / self.dt], -1)
 
     def world_vertices(self, state: torch.Tensor) -> torch.Tensor:
         """World-frame polygon vertices ``(..., N, V, 2)``; padded entries repeat a real vertex."""
