@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 
 from rtg.sim.terms.barrier import barrier
-from rtg.sim.terms.kinematics import psd_project, relative_position
+from rtg.sim.terms.kinematics import psd_project, pull_back_gradient, pull_back_hessian, relative_position
 
 __all__ = ["ClosestPoints", "closest_points", "contact_stencils"]
 
@@ -94,12 +94,12 @@ def contact_stencils(
     if order == 0:
         return value, None, None, cp
     g_q = (2 * kappa * b1)[..., None] * cp.diff  # (S, 2)
-    grad = (jac.transpose(-1, -2) @ g_q[..., None]).squeeze(-1)
+    grad = pull_back_gradient(jac, g_q)
     if order == 1:
         return value, grad, None, cp
     eye = torch.eye(2, dtype=q.dtype, device=q.device)
     n = cp.normal
     h_s = torch.where(cp.on_edge[..., None, None], 2 * n[..., :, None] * n[..., None, :], 2 * eye)
     h_q = kappa * (4 * b2[..., None, None] * cp.diff[..., :, None] * cp.diff[..., None, :] + b1[..., None, None] * h_s)
-    hess = jac.transpose(-1, -2) @ h_q @ jac + curvature(g_q)
+    hess = pull_back_hessian(jac, h_q) + curvature(g_q)
     return value, grad, psd_project(hess) if project else hess, cp

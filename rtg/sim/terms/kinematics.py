@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["perp", "psd_project", "rotate", "world_offset", "relative_position"]
+__all__ = ["perp", "pull_back_gradient", "pull_back_hessian", "psd_project", "rotate", "world_offset", "relative_position"]
 
 
 def perp(v: torch.Tensor) -> torch.Tensor:
@@ -92,3 +92,19 @@ def psd_project(hess: torch.Tensor) -> torch.Tensor:
         return hess
     evals, evecs = torch.linalg.eigh(hess)
     return (evecs * evals.clamp_min(0)[..., None, :]) @ evecs.transpose(-1, -2)
+
+
+def pull_back_gradient(jac: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """``Jᵀ g`` for ``jac (..., 2, 6)`` and ``g (..., 2)``, as broadcast arithmetic.
+
+    (Batched matmul of 2-row matrices is dominated by per-matrix overhead on CPU.)
+    """
+    return jac[..., 0, :] * g[..., 0, None] + jac[..., 1, :] * g[..., 1, None]
+
+
+def pull_back_hessian(jac: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """``Jᵀ H J`` for ``jac (..., 2, 6)`` and symmetric ``h (..., 2, 2)``, as broadcast arithmetic."""
+    j0, j1 = jac[..., 0, :], jac[..., 1, :]
+    a0 = j0 * h[..., 0, 0, None] + j1 * h[..., 1, 0, None]  # (Jᵀ H)[:, 0]
+    a1 = j0 * h[..., 0, 1, None] + j1 * h[..., 1, 1, None]
+    return a0[..., :, None] * j0[..., None, :] + a1[..., :, None] * j1[..., None, :]

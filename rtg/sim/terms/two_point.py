@@ -9,17 +9,17 @@ from __future__ import annotations
 
 import torch
 
-from rtg.sim.terms.kinematics import psd_project, world_offset
+from rtg.sim.terms.kinematics import psd_project, pull_back_gradient, pull_back_hessian, world_offset
 from rtg.sim.terms.mollifier import friction_mollifier
 
 __all__ = ["hinge_stencils", "friction_stencils"]
 
 
 def _chain(jac, curvature, g_r, h_r, order: int, project: bool):
-    grad = (jac.transpose(-1, -2) @ g_r[..., None]).squeeze(-1) if order >= 1 else None
+    grad = pull_back_gradient(jac, g_r) if order >= 1 else None
     if order < 2:
         return grad, None
-    hess = jac.transpose(-1, -2) @ h_r @ jac + curvature(g_r)
+    hess = pull_back_hessian(jac, h_r) + curvature(g_r)
     return grad, psd_project(hess) if project else hess
 
 
