@@ -43,6 +43,12 @@ class NewtonOptions:
             ``"exact"``: the exact Hessian of Ψ, replaced by its eigenvalue-clamped projection
             only where it is not positive definite.
         max_line_search: backtracking halvings before an element is declared stalled.
+
+    Example:
+        >>> from rtg.sim import Simulator, mixed_scene
+        >>> sim = Simulator(mixed_scene(), newton=NewtonOptions(tolerance=1e-7, max_iterations=50))
+        >>> sim.newton.hessian
+        'exact'
     """
 
     max_iterations: int = 100

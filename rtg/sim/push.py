@@ -89,6 +89,14 @@ def pusher_start(
 
     Returns:
         ``(..., 2)`` pusher start positions (pusher orientation 0).
+
+    Example:
+        >>> import torch
+        >>> from rtg.sim import Scene, Simulator, regular_polygon, rectangle
+        >>> sim = Simulator(Scene([regular_polygon(12, 0.25, density=50.0), rectangle(1.0, 1.0)]))
+        >>> s = torch.zeros(2, 6, dtype=torch.float64)
+        >>> pusher_start(sim, s, torch.tensor(1), torch.tensor([1.0, 0.0])).tolist()  # -(0.5 + 0.25 + d̂)
+        [-0.77, 0.0]
     """
     clearance = sim.params.contact_distance if clearance is None else float(clearance)
     lead = state.shape[:-2]
@@ -152,6 +160,17 @@ def drive_pusher(
     The continuous action (x, y, Δx, Δy) of the TD3 variant is exactly this call. Where the start
     overlaps a body the push is invalid: nothing is simulated and the state is returned unchanged
     (``valid`` False, ``converged`` False).
+
+    Example:
+        >>> import torch
+        >>> from rtg.sim import Scene, Simulator, regular_polygon, rectangle
+        >>> sim = Simulator(Scene([regular_polygon(12, 0.25, density=50.0), rectangle(1.0, 1.0)]))
+        >>> s = torch.zeros(2, 2, 6, dtype=torch.float64)
+        >>> s[:, 0, 0] = -5.0                                      # pusher parked away
+        >>> start = torch.tensor([[-1.0, 0.0], [0.0, 0.2]], dtype=torch.float64)   # 2nd is inside the box
+        >>> out = drive_pusher(sim, s, start, torch.tensor([[1.5, 0.0], [1.5, 0.0]], dtype=torch.float64))
+        >>> out.valid.tolist(), bool(out.state[0, 1, 0] > 0.5)
+        ([True, False], True)
     """
     if int(substeps) != substeps or substeps < 1:
         raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
