@@ -1,4 +1,5 @@
-"""Forward push benchmark: ms per env-action of ``rtg.sim.push`` versus pybox2d on the same pushes.
+"""Forward push benchmark: ms per env-action of ``rtg.sim.push`` (compiled and torch backends)
+versus pybox2d on the same pushes.
 
 Scene: the pusher and six mixed convex objects (``rtg.sim.mixed_scene``), random collision-free
 placements, random discrete push actions (object, one of 8 directions), stride 2.0, h sub-steps.
@@ -33,21 +34,18 @@ def random_actions(n: int, n_objects: int, gen: torch.Generator):
     return body, angle
 
 
-def time_ours(sim: Simulator, batch: int, substeps: int, repeats: int, gen: torch.Generator) -> dict:
-    state = random_placements(sim, batch, gen, half_width=3.2)
-    body, angle = random_actions(batch, sim.num_bodies - 1, gen)
-    push(sim, state, body, angle, substeps=substeps)  # warm-up
+def time_ours(sim: Simulator, state, body, angle, substeps: int, repeats: int, backend: str) -> dict:
+    push(sim, state, body, angle, substeps=substeps, backend=backend)  # warm-up (and numba compile)
     times, iters, conv = [], [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = push(sim, state, body, angle, substeps=substeps)
+        out = push(sim, state, body, angle, substeps=substeps, backend=backend)
         times.append(time.perf_counter() - t0)
         iters.append(out.newton_iterations.double().mean().item() / substeps)
         conv.append(out.converged.double().mean().item())
     wall = statistics.median(times)
-    return {"batch": batch, "wall_s": wall, "ms_per_env_action": 1e3 * wall / batch,
-            "newton_iterations_per_substep": statistics.median(iters), "converged_fraction": min(conv),
-            "state": state, "body": body, "angle": angle}
+    return {"wall_s": wall, "ms_per_env_action": 1e3 * wall / state.shape[0],
+            "newton_iterations_per_substep": statistics.median(iters), "converged_fraction": min(conv)}
 
 
 def time_box2d(sim: Simulator, state: torch.Tensor, body: torch.Tensor, angle: torch.Tensor, stride: float) -> dict | None:
@@ -78,17 +76,24 @@ def main() -> None:
     sim = Simulator(mixed_scene(), device=args.device)
     gen = torch.Generator().manual_seed(args.seed)
     rows = []
-    print(f"{'batch':>6} {'ms/env-action':>14} {'newton it/substep':>18} {'converged':>10} {'box2d ms':>9} {'ours/box2d':>11}")
+    print(f"{'batch':>6} {'compiled ms':>12} {'torch ms':>9} {'newton it/sub':>14} {'converged':>10} "
+          f"{'box2d ms':>9} {'compiled/box2d':>15} {'torch/box2d':>12}")
     for batch in args.batches:
-        r = time_ours(sim, batch, args.substeps, args.repeats, gen)
-        b2 = time_box2d(sim, r.pop("state"), r.pop("body"), r.pop("angle"), 2.0)
-        r["box2d_ms_per_env_action"] = b2["ms_per_env_action"] if b2 else None
-        r["ratio_ours_over_box2d"] = r["ms_per_env_action"] / b2["ms_per_env_action"] if b2 else None
+        state = random_placements(sim, batch, gen, half_width=3.2)
+        body, angle = random_actions(batch, sim.num_bodies - 1, gen)
+        fast = time_ours(sim, state, body, angle, args.substeps, args.repeats, "compiled")
+        ref = time_ours(sim, state, body, angle, args.substeps, max(1, args.repeats // 2) if batch > 64 else args.repeats, "torch")
+        b2 = time_box2d(sim, state, body, angle, 2.0)
+        r = {"batch": batch, "compiled": fast, "torch": ref,
+             "box2d_ms_per_env_action": b2["ms_per_env_action"] if b2 else None}
+        r["ratio_compiled_over_box2d"] = fast["ms_per_env_action"] / b2["ms_per_env_action"] if b2 else None
+        r["ratio_torch_over_box2d"] = ref["ms_per_env_action"] / b2["ms_per_env_action"] if b2 else None
         rows.append(r)
         b2_ms = f"{r['box2d_ms_per_env_action']:9.3f}" if b2 else f"{'n/a':>9}"
-        ratio = f"{r['ratio_ours_over_box2d']:11.1f}" if b2 else f"{'n/a':>11}"
-        print(f"{batch:>6} {r['ms_per_env_action']:14.2f} {r['newton_iterations_per_substep']:18.2f} "
-              f"{r['converged_fraction']:10.3f} {b2_ms} {ratio}")
+        c_ratio = f"{r['ratio_compiled_over_box2d']:15.2f}" if b2 else f"{'n/a':>15}"
+        t_ratio = f"{r['ratio_torch_over_box2d']:12.1f}" if b2 else f"{'n/a':>12}"
+        print(f"{batch:>6} {fast['ms_per_env_action']:12.3f} {ref['ms_per_env_action']:9.2f} "
+              f"{fast['newton_iterations_per_substep']:14.2f} {fast['converged_fraction']:10.3f} {b2_ms} {c_ratio} {t_ratio}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"command": "python bench/forward.py " + " ".join(
                 f"--{k} {' '.join(map(str, v)) if isinstance(v, list) else v}" for k, v in vars(args).items() if k != "out"),

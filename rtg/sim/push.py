@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import torch
 
+from rtg.sim.fast_push import drive_pusher_compiled
 from rtg.sim.geometry import polygons_overlap, transform_points
 from rtg.sim.simulator import Simulator
 from rtg.sim.terms.body import damping, inertia
@@ -24,6 +25,13 @@ from rtg.sim.terms.body import damping, inertia
 __all__ = ["PushResult", "push", "drive_pusher", "pusher_start", "tracking_control"]
 
 _MAX_RAW = 10.0  # |raw control| at saturation: tanh(10) = 1 - 4e-9
+BACKENDS = ("auto", "torch", "compiled")
+
+
+def compiled_applies(sim: Simulator) -> bool:
+    """Whether the compiled push (:mod:`rtg.sim.fast_push`) implements this simulator's physics."""
+    return (sim.device.type == "cpu" and sim.mode == "quasi_static" and sim.dtype == torch.float64
+            and sim.params.barrier == "ipc" and sim.newton.hessian == "exact")
 
 
 class PushResult(NamedTuple):
@@ -44,6 +52,7 @@ def push(
     stride: float = 2.0,
     substeps: int = 10,
     clearance: float | None = None,
+    backend: str = "auto",
 ) -> PushResult:
     """Push ``body`` (index >= 1) along ``angle`` by ``stride``: the discrete push action.
 
@@ -56,6 +65,7 @@ def push(
         substeps: time steps per push, h (>= 1).
         clearance: gap kept between the placed pusher and every body (default: the contact
             distance d̂, so the push starts with no contact force).
+        backend: see :func:`drive_pusher`.
 
     Example:
         >>> import math, torch
@@ -75,7 +85,7 @@ def push(
         raise ValueError(f"body must be in 1..{n - 1} (body 0 is the pusher), got {body.unique().tolist()}")
     direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
     start = pusher_start(sim, state, body, direction, clearance)
-    return drive_pusher(sim, state, start, stride * direction, substeps)
+    return drive_pusher(sim, state, start, stride * direction, substeps, backend)
 
 
 def pusher_start(
@@ -153,13 +163,23 @@ def tracking_control(sim: Simulator, state: torch.Tensor, target: torch.Tensor) 
 
 
 def drive_pusher(
-    sim: Simulator, state: torch.Tensor, start: torch.Tensor, displacement: torch.Tensor, substeps: int = 10
+    sim: Simulator,
+    state: torch.Tensor,
+    start: torch.Tensor,
+    displacement: torch.Tensor,
+    substeps: int = 10,
+    backend: str = "auto",
 ) -> PushResult:
     """Place the pusher at ``start (..., 2)`` and drive it by ``displacement (..., 2)``.
 
     The continuous action (x, y, Δx, Δy) of the TD3 variant is exactly this call. Where the start
     overlaps a body the push is invalid: nothing is simulated and the state is returned unchanged
     (``valid`` False, ``converged`` False).
+
+    ``backend``: ``"torch"`` runs :meth:`Simulator.step` per sub-step; ``"compiled"`` runs the same
+    algorithm compiled with numba (:mod:`rtg.sim.fast_push`; quasi-static, float64, CPU, IPC
+    barrier, exact Hessian), about 50× faster at batch 64; ``"auto"`` picks ``"compiled"`` where
+    it applies.
 
     Example:
         >>> import torch
@@ -174,6 +194,12 @@ def drive_pusher(
     """
     if int(substeps) != substeps or substeps < 1:
         raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    compiled = compiled_applies(sim)
+    if backend == "compiled" and not compiled:
+        raise ValueError("backend 'compiled' needs a quasi_static float64 simulator on the CPU with the 'ipc' "
+                         "barrier and NewtonOptions(hessian='exact')")
     state = torch.as_tensor(state).to(sim.device, sim.dtype)
     lead = state.shape[:-2]
     n = sim.num_bodies
@@ -182,18 +208,23 @@ def drive_pusher(
     disp = displacement.reshape(-1, 2).to(s)
     s[:, 0, :2], s[:, 0, 2:] = start, 0.0
     valid = ~_pusher_overlaps(sim, s)
-    iterations = torch.zeros(s.shape[0], dtype=torch.long, device=s.device)
-    converged = valid.clone()
     rows = valid.nonzero(as_tuple=True)[0]
-    x, x_start, x_disp = s[rows], start[rows], disp[rows]
-    zeros = torch.zeros_like(x_start[:, :1])
-    for k in range(1, substeps + 1 if rows.numel() else 1):
-        target = torch.cat([x_start + (k / substeps) * x_disp, zeros], -1)
-        x, info = sim.step(x, tracking_control(sim, x, target), return_info=True)
-        iterations[rows] += info.iterations
-        converged[rows] &= info.converged
-    if sim.mode == "quasi_static":
-        x = torch.cat([x[..., :3], torch.zeros_like(x[..., 3:])], -1)
+    iterations = torch.zeros(s.shape[0], dtype=torch.long, device=s.device)
+    converged = torch.zeros(s.shape[0], dtype=torch.bool, device=s.device)
+    if compiled and backend != "torch":
+        out, its, conv = drive_pusher_compiled(sim, s[rows].numpy(), start[rows].numpy(), disp[rows].numpy(), substeps)
+        x, iterations[rows], converged[rows] = torch.from_numpy(out), torch.from_numpy(its), torch.from_numpy(conv)
+    else:
+        x, x_start, x_disp = s[rows], start[rows], disp[rows]
+        converged[rows] = True
+        zeros = torch.zeros_like(x_start[:, :1])
+        for k in range(1, substeps + 1 if rows.numel() else 1):
+            target = torch.cat([x_start + (k / substeps) * x_disp, zeros], -1)
+            x, info = sim.step(x, tracking_control(sim, x, target), return_info=True)
+            iterations[rows] += info.iterations
+            converged[rows] &= info.converged
+        if sim.mode == "quasi_static":
+            x = torch.cat([x[..., :3], torch.zeros_like(x[..., 3:])], -1)
     s = state.reshape(-1, n, 6).clone()
     s[rows] = x
     return PushResult(s.reshape(*lead, n, 6), start.reshape(*lead, 2), valid.reshape(lead),
