@@ -11,7 +11,7 @@ def test_torch_is_2_14_and_torchrl_extension_loads():
     assert torchrl.__version__.startswith("0.14")
 
 
-def test_package_exposes_simulator():
+def test_package_exposes_its_layers():
     import rtg
 
-    assert rtg.sim.Simulator and rtg.__version__
+    assert rtg.sim.Simulator and rtg.linalg.block_tridiag_solve and rtg.__version__

@@ -111,9 +111,9 @@ def pusher_start(
     clearance = sim.params.contact_distance if clearance is None else float(clearance)
     lead = state.shape[:-2]
     st = sim.tensors
-    s = state.reshape(-1, sim.num_bodies, 6).to(sim.dtype)
-    d = direction.reshape(-1, 2).to(sim.dtype)
-    b = body.reshape(-1)
+    s = state.reshape(-1, sim.num_bodies, 6).to(sim.device, sim.dtype)
+    d = direction.reshape(-1, 2).to(sim.device, sim.dtype)
+    b = body.reshape(-1).to(sim.device)
     origin = s[torch.arange(s.shape[0]), b, :2]  # (B, 2)
     pusher = st.vertices[0][st.vertex_mask[0]]  # (Vp, 2), orientation 0
     others = transform_points(st.vertices[1:], s[:, 1:, :3])  # (B, K, V, 2)
