@@ -73,21 +73,20 @@ def test_invalid_start_leaves_state_unchanged():
         drive_pusher(sim, s, torch.zeros(2, dtype=f64), torch.ones(2, dtype=f64), substeps=0)
 
 
-def test_no_overlap_and_no_nan_over_a_thousand_random_pushes_in_mixed_scenes():
+@pytest.mark.parametrize("backend, scenes, rounds", [("compiled", 512, 4), ("torch", 128, 2)])
+def test_no_overlap_and_no_nan_over_many_random_pushes_in_mixed_scenes(backend, scenes, rounds):
+    """2048 pushes on the compiled backend, 256 on the torch reference (which is 30× slower)."""
     sim = Simulator(mixed_scene())
     gen = torch.Generator().manual_seed(1)
-    s = random_placements(sim, 256, gen, half_width=2.6)
-    pushes = 0
-    for _ in range(4):  # 4 consecutive random pushes of 256 scenes
-        body = torch.randint(1, 7, (256,), generator=gen)
-        angle = torch.randint(0, 8, (256,), generator=gen).to(f64) * math.pi / 4
-        out = push(sim, s, body, angle)
+    s = random_placements(sim, scenes, gen, half_width=2.6)
+    for _ in range(rounds):  # consecutive random pushes of every scene
+        body = torch.randint(1, 7, (scenes,), generator=gen)
+        angle = torch.randint(0, 8, (scenes,), generator=gen).to(f64) * math.pi / 4
+        out = push(sim, s, body, angle, backend=backend)
         assert torch.isfinite(out.state).all()
-        assert not overlapping_pairs(sim, out.state).any(-1).any()
+        assert not overlapping_pairs(sim, out.state).any()
         assert out.converged.float().mean() > 0.99
         s = out.state
-        pushes += 256
-    assert pushes >= 1000
 
 
 def test_hinged_chain_stays_intact_and_free_of_overlaps():
@@ -103,7 +102,7 @@ def test_hinged_chain_stays_intact_and_free_of_overlaps():
     for _ in range(6):
         body = torch.randint(1, 7, (64,), generator=gen)
         angle = torch.randint(0, 8, (64,), generator=gen).to(f64) * math.pi / 4
-        out = push(sim, s, body, angle)
+        out = push(sim, s, body, angle)  # compiled backend (the torch one is matched in test_fast_push)
         s = out.state
         assert torch.isfinite(s).all() and not overlapping_pairs(sim, s).any(-1).any()
         worst = max(worst, float(residual(s).max()))
