@@ -206,3 +206,10 @@ def test_residual_jacobians_match_finite_differences(dynamic):
         assert (j[0] - fd).abs().max() / scale < 1e-5, name
     if not dynamic:
         assert torch.count_nonzero(jac.d_previous) == 0
+
+
+def test_simulator_energy_gradient_is_the_residual():
+    sim, p1, p0, pm, control = _contact_rich_problem(False)
+    x = p1.clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(sim.energy(x, p0, pm, control).sum(), x)
+    assert torch.allclose(g.reshape(1, -1), sim.residual(p1, p0, pm, control), rtol=1e-10, atol=1e-8)
