@@ -8,6 +8,9 @@ bounded control: the raw control is chosen so that, unobstructed, the target is 
 pusher's next pose (the force is the gradient of the pusher's own inertia and damping at the
 target), saturating at the force bound when obstructed. In quasi-static mode the bodies are at
 rest afterwards, so the returned state has zero velocities.
+
+Two backends run the sub-steps: ``"torch"`` (:meth:`Simulator.step`, the differentiable
+reference) and ``"compiled"`` (:mod:`rtg.sim.fast_push`, the same solver in numba, ~50× faster).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from rtg.sim.geometry import polygons_overlap, transform_points
 from rtg.sim.simulator import Simulator
 from rtg.sim.terms.body import damping, inertia
 
-__all__ = ["PushResult", "push", "drive_pusher", "pusher_start", "tracking_control"]
+__all__ = ["BACKENDS", "PushResult", "compiled_applies", "push", "drive_pusher", "pusher_start", "tracking_control"]
 
 _MAX_RAW = 10.0  # |raw control| at saturation: tanh(10) = 1 - 4e-9
 BACKENDS = ("auto", "torch", "compiled")
@@ -35,7 +38,7 @@ def compiled_applies(sim: Simulator) -> bool:
 
 
 class PushResult(NamedTuple):
-    """Outcome of a batch of pushes (leading dims flattened to B)."""
+    """Outcome of a batch of pushes, with the leading dims of the input state."""
 
     state: torch.Tensor  # (..., N, 6) state after the push
     pusher_start: torch.Tensor  # (..., 2) where the pusher was placed
