@@ -415,8 +415,7 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
                 accepted = True
                 break
             alpha *= 0.5
-        if not accepted:
-            _energy(p, p0, force, model, fric, nfric, grad, hess, 0)
+        if not accepted:  # stalled: keep the last feasible iterate, not converged
             break
         p = cand
         value = _energy(p, p0, force, model, fric, nfric, grad, hess, 2)
