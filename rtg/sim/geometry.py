@@ -18,6 +18,7 @@ __all__ = [
     "rotation",
     "transform_points",
     "polygons_overlap",
+    "edge_normals",
 ]
 
 _MIN_AREA = 1e-6
@@ -196,7 +197,7 @@ def polygons_overlap(
     """
     mask_a = mask_a.expand(verts_a.shape[:-1])
     mask_b = mask_b.expand(verts_b.shape[:-1])
-    axes = torch.cat([_edge_normals(verts_a, mask_a), _edge_normals(verts_b, mask_b)], -2)
+    axes = torch.cat([edge_normals(verts_a, mask_a), edge_normals(verts_b, mask_b)], -2)
     axis_valid = torch.cat([mask_a, mask_b], -1)
     proj_a = torch.einsum("...kd,...ad->...ak", verts_a, axes)
     proj_b = torch.einsum("...kd,...ad->...ak", verts_b, axes)
@@ -210,8 +211,11 @@ def polygons_overlap(
     return ~(separated & axis_valid).any(-1)
 
 
-def _edge_normals(verts: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Outward unit edge normals from each real vertex to the next real vertex."""
+def edge_normals(verts: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Outward unit edge normals ``(..., K, 2)`` from each real vertex to the next real one.
+
+    Padded vertices (which repeat the last real vertex) get the closing edge's normal again.
+    """
     nxt = _next_real_vertex(verts, mask)
     e = nxt - verts
     n = torch.stack([e[..., 1], -e[..., 0]], -1)

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import torch
 
 from rtg.sim.fast_push import drive_pusher_compiled
-from rtg.sim.geometry import polygons_overlap, transform_points
+from rtg.sim.geometry import edge_normals, polygons_overlap, transform_points
 from rtg.sim.simulator import Simulator
 from rtg.sim.terms.body import damping, inertia
 
@@ -121,7 +121,8 @@ def pusher_start(
     pusher = st.vertices[0][st.vertex_mask[0]]  # (Vp, 2), orientation 0
     others = transform_points(st.vertices[1:], s[:, 1:, :3])  # (B, K, V, 2)
     mask = st.vertex_mask[1:]  # (K, V)
-    axes = torch.cat([_unit_normals(pusher).expand(*others.shape[:2], -1, -1), _masked_normals(others, mask)], -2)
+    pusher_axes = edge_normals(pusher, torch.ones(pusher.shape[0], dtype=torch.bool, device=pusher.device))
+    axes = torch.cat([pusher_axes.expand(*others.shape[:2], -1, -1), edge_normals(others, mask)], -2)
     proj_p = torch.einsum("vd,bkad->bkav", pusher, axes)
     proj_o = torch.einsum("bkvd,bkad->bkav", others, axes)
     big = torch.finfo(s.dtype).max
@@ -239,18 +240,3 @@ def _pusher_overlaps(sim: Simulator, s: torch.Tensor) -> torch.Tensor:
     world = sim.world_vertices(s)  # (B, N, V, 2)
     hit = polygons_overlap(world[:, :1].expand_as(world[:, 1:]), st.vertex_mask[0], world[:, 1:], st.vertex_mask[1:])
     return hit.any(-1)
-
-
-def _unit_normals(v: torch.Tensor) -> torch.Tensor:
-    e = v.roll(-1, -2) - v
-    nrm = torch.stack([e[..., 1], -e[..., 0]], -1)
-    return nrm / nrm.norm(dim=-1, keepdim=True)
-
-
-def _masked_normals(v: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Unit normals of padded polygons; padding edges get a copy of a real normal (harmless)."""
-    e = v.roll(-1, -2) - v
-    nrm = torch.stack([e[..., 1], -e[..., 0]], -1)
-    length = nrm.norm(dim=-1, keepdim=True)
-    first = nrm[..., :1, :] / length[..., :1, :]
-    return torch.where(length > 0, nrm / length.clamp_min(torch.finfo(v.dtype).tiny), first)
