@@ -12,13 +12,18 @@ Example:
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import torch
 
-from rtg.sim.geometry import Polygon, polygons_overlap, rectangle, regular_polygon
+from rtg.sim.geometry import Polygon, polygons_overlap, rectangle, regular_polygon, transform_points
 from rtg.sim.scene import Hinge, Scene
 
-__all__ = ["pusher_polygon", "mixed_scene", "hinged_chain", "random_placements", "overlapping_pairs"]
+__all__ = [
+    "PARKED", "pusher_polygon", "mixed_scene", "hinged_chain", "random_placements", "place_bodies", "overlapping_pairs",
+]
+
+PARKED = (50.0, 50.0)  # where the pusher waits between pushes: far from every object
 
 
 def pusher_polygon(radius: float = 0.25, density: float = 50.0) -> Polygon:
@@ -62,20 +67,84 @@ def random_placements(
 ) -> torch.Tensor:
     """Collision-free states ``(batch, N, 6)``: objects uniform in a square, random angles, at rest.
 
-    Rejection sampling of whole scenes (every pair at least ``clearance`` apart); the pusher is
-    parked far away, since every push places it anew.
+    The pusher is parked far away, since every push places it anew. See :func:`place_bodies`.
     """
+    def square(body: int, count: int, gen: torch.Generator) -> torch.Tensor:
+        return (torch.rand(count, 2, generator=gen, dtype=torch.float64) * 2 - 1) * half_width
+
+    return place_bodies(sim, batch, generator, square, clearance=clearance)
+
+
+CentreSampler = Callable[[int, int, torch.Generator], torch.Tensor]
+
+
+def place_bodies(
+    sim,
+    batch: int,
+    generator: torch.Generator,
+    centres: CentreSampler,
+    clearance: float = 0.05,
+    tries_per_body: int = 200,
+    max_rounds: int = 200,
+) -> torch.Tensor:
+    """Collision-free states ``(batch, N, 6)`` built body by body (random sequential placement).
+
+    Body k (k >= 1) gets a centre from ``centres(k, count, generator) -> (count, 2)`` and a uniform
+    angle, redrawn until it is at least ``clearance`` from bodies 1..k-1; a scene in which some
+    body finds no place within ``tries_per_body`` draws is started again. Bodies are at rest and the
+    pusher is parked far away (every push places it anew). Jointed scenes need poses that satisfy
+    their joints, so they are not placed here.
+
+    Raises:
+        ValueError: if ``max_rounds`` restarts do not fill every scene (the region is too small).
+
+    Example:
+        >>> import torch
+        >>> from rtg.sim import Simulator
+        >>> sim = Simulator(mixed_scene())
+        >>> disc = lambda k, m, g: torch.randn(m, 2, generator=g, dtype=torch.float64)
+        >>> s = place_bodies(sim, 3, torch.Generator().manual_seed(0), disc)
+        >>> bool(overlapping_pairs(sim, s).any())
+        False
+    """
+    if sim.scene.joints:
+        raise ValueError("place_bodies cannot place jointed scenes; build their poses from the joints")
     n = sim.num_bodies
     out = torch.zeros(batch, n, 6, dtype=torch.float64)
-    out[:, 0, :2] = 50.0
-    filled = torch.zeros(batch, dtype=torch.bool)
-    for _ in range(10_000):
-        cand = out.clone()
-        cand[:, 1:, :2] = (torch.rand(batch, n - 1, 2, generator=generator, dtype=torch.float64) * 2 - 1) * half_width
-        cand[:, 1:, 2] = torch.rand(batch, n - 1, generator=generator, dtype=torch.float64) * 2 * math.pi
-        take = ~overlapping_pairs(sim, cand, clearance).any(-1) & ~filled
-        out[take] = cand[take]
-        filled |= take
-        if filled.all():
+    out[:, 0, :2] = torch.tensor(PARKED, dtype=torch.float64)
+    todo = torch.arange(batch)
+    for _ in range(max_rounds):
+        placed = _place_rows(sim, out[todo].clone(), generator, centres, clearance, tries_per_body)
+        ok = placed[:, 1:, :2].isfinite().all(-1).all(-1)
+        out[todo[ok]] = placed[ok]
+        todo = todo[~ok]
+        if todo.numel() == 0:
             return out
-    raise ValueError(f"could not place the bodies without overlap in a square of half width {half_width}")
+    raise ValueError(f"could not place the bodies without overlap in {max_rounds} rounds; enlarge the region")
+
+
+def _place_rows(sim, rows: torch.Tensor, generator, centres: CentreSampler, clearance: float, tries: int):
+    """One placement round; scenes where a body found no place get NaN centres."""
+    world = sim.world_vertices(rows)
+    mask = sim.scene.vertex_mask
+    for k in range(1, sim.num_bodies):
+        pending = torch.arange(rows.shape[0])
+        for _ in range(tries):
+            m = pending.numel()
+            cand = torch.zeros(m, 3, dtype=torch.float64)
+            cand[:, :2] = centres(k, m, generator)
+            cand[:, 2] = torch.rand(m, generator=generator, dtype=torch.float64) * 2 * math.pi
+            verts = transform_points(sim.tensors.vertices[k], cand)
+            hit = torch.zeros(m, dtype=torch.bool)
+            if k > 1:
+                others = world[pending, 1:k]
+                hit = polygons_overlap(verts[:, None].expand_as(others), mask[k], others, mask[1:k],
+                                       tol=clearance).any(-1)
+            take = pending[~hit]
+            rows[take, k, :3] = cand[~hit]
+            world[take, k] = verts[~hit]
+            pending = pending[hit]
+            if pending.numel() == 0:
+                break
+        rows[pending, 1:, :2] = torch.nan
+    return rows
