@@ -1,6 +1,7 @@
 """rtg: Reverse Trajectory Generation for sparse-reward rigid-body manipulation."""
 
-from rtg import linalg, sim
+from rtg import envs, linalg, sim
+from rtg.envs import TASKS, make_env
 
 __version__ = "0.1.0"
-__all__ = ["linalg", "sim", "__version__"]
+__all__ = ["TASKS", "envs", "linalg", "make_env", "sim", "__version__"]

@@ -17,7 +17,7 @@ import itertools
 
 import torch
 
-__all__ = ["min_enclosing_circle", "max_centre_separation", "rigid_align"]
+__all__ = ["max_centre_separation", "min_enclosing_circle", "rigid_align"]
 
 _TOL = 1e-9
 
@@ -78,8 +78,8 @@ def max_centre_separation(group_a: torch.Tensor, group_b: torch.Tensor, radius: 
         raise ValueError(f"radius must be > 0, got {radius}")
     va, ok_a = _lens_vertices(group_a, radius)  # (..., Ka, 2), (..., Ka)
     vb, ok_b = _lens_vertices(group_b, radius)
-    inside_a = lambda x: _inside_all(x, group_a, radius)  # noqa: E731
-    inside_b = lambda x: _inside_all(x, group_b, radius)  # noqa: E731
+    inside_a = lambda x: _inside_all(x, group_a, radius)
+    inside_b = lambda x: _inside_all(x, group_b, radius)
     cands = []
     # vertex - vertex
     d = (va[..., :, None, :] - vb[..., None, :, :]).norm(dim=-1)

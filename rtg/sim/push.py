@@ -25,7 +25,10 @@ from rtg.sim.geometry import edge_normals, polygons_overlap, transform_points
 from rtg.sim.simulator import Simulator
 from rtg.sim.terms.body import damping, inertia
 
-__all__ = ["BACKENDS", "PushResult", "compiled_applies", "push", "drive_pusher", "pusher_start", "tracking_control"]
+__all__ = [
+    "BACKENDS", "PushResult", "compiled_applies", "push", "drive_pusher", "pusher_overlaps", "pusher_start",
+    "tracking_control",
+]
 
 _MAX_RAW = 10.0  # |raw control| at saturation: tanh(10) = 1 - 4e-9
 BACKENDS = ("auto", "torch", "compiled")
@@ -211,7 +214,7 @@ def drive_pusher(
     start = start.reshape(-1, 2).to(s)
     disp = displacement.reshape(-1, 2).to(s)
     s[:, 0, :2], s[:, 0, 2:] = start, 0.0
-    valid = ~_pusher_overlaps(sim, s)
+    valid = ~pusher_overlaps(sim, s)
     rows = valid.nonzero(as_tuple=True)[0]
     iterations = torch.zeros(s.shape[0], dtype=torch.long, device=s.device)
     converged = torch.zeros(s.shape[0], dtype=torch.bool, device=s.device)
@@ -235,7 +238,8 @@ def drive_pusher(
                       iterations.reshape(lead), converged.reshape(lead))
 
 
-def _pusher_overlaps(sim: Simulator, s: torch.Tensor) -> torch.Tensor:
+def pusher_overlaps(sim: Simulator, s: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` bool: whether the pusher (body 0) of each state ``(B, N, 6)`` overlaps another body."""
     st = sim.tensors
     world = sim.world_vertices(s)  # (B, N, V, 2)
     hit = polygons_overlap(world[:, :1].expand_as(world[:, 1:]), st.vertex_mask[0], world[:, 1:], st.vertex_mask[1:])
