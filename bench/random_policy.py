@@ -8,7 +8,7 @@ throughput at this batch size, and whether any state was non-finite or overlappi
 Usage:
     python bench/random_policy.py [--episodes 1000] [--tasks gathering sorting artmanip] [--seed 0]
 
-Writes bench/results/random_policy.json next to this file.
+Writes bench/results/random_policy.json next to this file, replacing only the rows of the tasks run.
 """
 
 from __future__ import annotations
@@ -70,10 +70,11 @@ def main() -> None:
               f"{r['iher_success_rate']:>7.2%} {r['bad_states']:>4} {r['ms_per_env_step']:>8.2f}", flush=True)
     out = Path(__file__).parent / "results" / "random_policy.json"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({"command": "python bench/random_policy.py " + " ".join(
-        f"--{k} {' '.join(map(str, v)) if isinstance(v, list) else v}" for k, v in vars(args).items()),
-        "machine": platform.processor() or platform.machine(), "torch_threads": torch.get_num_threads(),
-        "results": rows}, indent=2))
+    kept = json.loads(out.read_text())["results"] if out.exists() else []
+    rows = [r for r in kept if r["task"] not in args.tasks] + rows
+    command = f"python bench/random_policy.py --episodes {args.episodes} --seed {args.seed} --tasks <task>"
+    out.write_text(json.dumps({"command": command, "machine": platform.processor() or platform.machine(),
+                               "torch_threads": torch.get_num_threads(), "results": rows}, indent=2))
     print(f"wrote {out}")
 
 

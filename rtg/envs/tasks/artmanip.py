@@ -57,7 +57,7 @@ class ArtManip(Task):
     links: int = 6
     link_length: float = 0.9
     link_width: float = 0.4
-    bend: float = 0.8
+    bend: float = 1.1
     tolerance: float = 0.35
     target_centroid: tuple[float, float] = (0.0, 0.0)
     spawn_radius: float = 1.5
