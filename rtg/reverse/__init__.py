@@ -1,0 +1,7 @@
+"""The Reverse Rigid-Body Simulator: batched SQP over push trajectories, then forward replay."""
+
+from rtg.reverse.simulator import STATUS, ReverseSimulator
+from rtg.reverse.sqp import SQPOptions, SQPResult, solve_sqp
+from rtg.reverse.trajectory import PushTrajectory
+
+__all__ = ["STATUS", "PushTrajectory", "ReverseSimulator", "SQPOptions", "SQPResult", "solve_sqp"]

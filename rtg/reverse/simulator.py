@@ -1,0 +1,170 @@
+"""The Reverse Rigid-Body Simulator: predecessors of states under push actions (paper §4.1–4.2).
+
+For each (state s_{t+1}, action a) it finds a trajectory p_0 … p_h that satisfies, sub-step by
+sub-step, the optimality conditions the forward simulator solves (:mod:`rtg.reverse.trajectory`),
+by batched SQP (:mod:`rtg.reverse.sqp`), and then replays the action forward from the optimised
+predecessor through the env's own dynamics: the returned transition (``prev_state`` →
+``replayed_state``) is a true transition of the environment whatever the optimiser did, and
+``gap`` says how far the replay landed from the requested state.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from rtg.envs.dynamics import decode_discrete
+from rtg.envs.push_env import PushEnv
+from rtg.reverse.sqp import STATUS, SQPOptions, StagedProblem, solve_sqp
+from rtg.reverse.trajectory import PushTrajectory
+from rtg.sim.scenes import PARKED, overlapping_pairs
+
+__all__ = ["ReverseSimulator", "STATUS"]
+
+
+class ReverseSimulator:
+    """Reverse pushes of an env's task (quasi-static), batched over any number of candidates.
+
+    Args:
+        env: the :class:`~rtg.envs.PushEnv` whose push dynamics are reversed and replayed.
+        options: :class:`~rtg.reverse.sqp.SQPOptions` (iteration cap, tolerances, KKT method).
+        objective_weight: weight of the paper's Eq. 6 term ``Σ_i x_0^i · d`` (bodies moved back
+            along the push); with as many constraints as unknowns it only breaks ties in the merit.
+
+    Example:
+        >>> import torch, rtg
+        >>> from rtg.reverse import ReverseSimulator
+        >>> env = rtg.make_env("gathering", seed=0)
+        >>> rs = ReverseSimulator(env)
+        >>> out = rs.reverse(env.reset()["state"], torch.tensor([0]))
+        >>> sorted(k for k in out.keys() if k != "controls")[:4]
+        ['constraint_violation', 'converged', 'gap', 'iterations']
+    """
+
+    def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float = 1e-3):
+        if not isinstance(env, PushEnv):
+            raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
+        if env.sim.mode != "quasi_static":
+            raise ValueError("ReverseSimulator needs an env whose simulator is quasi_static")
+        self.env, self.sim = env, env.sim
+        self.options = options or SQPOptions()
+        self.objective_weight = float(objective_weight)
+        self.substeps = env.dynamics.substeps
+
+    def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False) -> TensorDict:
+        """Predecessors of ``state (..., N, 6)`` under ``action`` (``(...)`` discrete or ``(..., 4)`` continuous).
+
+        Returns a TensorDict with the leading shape: ``prev_state``, ``replayed_state``, ``gap``
+        (mean object-centre distance between replay and ``state``), ``converged``, ``status``
+        (index into :data:`STATUS`), ``iterations``, ``constraint_violation`` (‖E‖∞) and
+        ``controls`` (the tracking controls of the optimised trajectory, ``(h, 3)``); with
+        ``diagnostics`` also ``trajectory`` ``(h+1, N, 3)`` and ``violation_history``.
+        """
+        state = torch.as_tensor(state).to(torch.float64)
+        n = self.sim.num_bodies
+        if state.shape[-2:] != (n, 6):
+            raise ValueError(f"state must have shape (..., {n}, 6), got {tuple(state.shape)}")
+        lead = state.shape[:-2]
+        flat = state.reshape(-1, n, 6)
+        discrete = self.env.action_mode == "discrete"
+        if discrete:
+            action = torch.as_tensor(action).expand(lead).reshape(-1)
+            body, angle = decode_discrete(action, n - 1)
+            direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+            disp = self.env.push_stride * direction
+            problem = PushTrajectory(self.sim, flat, disp, self.substeps, body=body)
+        else:
+            action = torch.as_tensor(action, dtype=torch.float64).expand(*lead, 4).reshape(-1, 4)
+            body, disp = None, action[:, 2:]
+            problem = PushTrajectory(self.sim, flat, disp, self.substeps, start=action[:, :2])
+        v0, plausible = self._initial_guess(problem, flat, body)
+        gradient = torch.zeros_like(v0)
+        objects = slice(3, 3 * n)
+        gradient[:, 0, objects] = self.objective_weight * torch.cat(
+            [problem.direction, torch.zeros_like(problem.direction[:, :1])], -1).repeat(1, n - 1)
+        staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, gradient,
+                               problem.pinned, problem.rows)
+        result = solve_sqp(staged, v0, self.options, active=plausible)
+        p = problem.poses(result.v)
+        prev = torch.zeros_like(flat)
+        prev[:, :, :3] = p[:, 0]
+        prev[:, 0, :3] = torch.tensor([*PARKED, 0.0], dtype=prev.dtype)
+        replayed = self._replay(prev, action, body, disp, discrete)
+        gap = (replayed[:, 1:, :2] - flat[:, 1:, :2]).norm(dim=-1).mean(-1)
+        converged = result.status == STATUS.index("converged")
+        out = {
+            "prev_state": prev, "replayed_state": replayed, "gap": gap, "converged": converged,
+            "status": result.status, "iterations": result.iterations, "constraint_violation": result.violation,
+            "controls": self._controls(problem, result.v),
+        }
+        if diagnostics:
+            out["trajectory"] = p
+            hist = torch.stack(result.history, -1) if result.history else result.violation[:, None]
+            out["violation_history"] = hist
+        return TensorDict(out, batch_size=[flat.shape[0]]).reshape(*lead) if lead else TensorDict(
+            {k: v[0] for k, v in out.items()}, batch_size=[])
+
+    def _replay(self, prev, action, body, disp, discrete):
+        dyn = self.env.dynamics
+        if discrete:
+            angle = torch.atan2(disp[:, 1], disp[:, 0])
+            return dyn.discrete(prev, body, angle).state
+        return dyn.continuous(prev, action[:, :2], action[:, 2:]).state
+
+    def _controls(self, problem: PushTrajectory, v: torch.Tensor) -> torch.Tensor:
+        B, h, N = v.shape[0], problem.h, problem.bodies
+        p, q = problem.poses(v), v[..., 3 * N:]
+        frac = (torch.arange(1, h + 1, dtype=v.dtype) / h).repeat(B)[:, None]
+        return problem._control(p[:, :-1].reshape(B * h, N, 3), q[:, :-1].reshape(B * h, 2), frac,
+                                problem.displacement.repeat_interleave(h, 0)).reshape(B, h, 3)
+
+    def _initial_guess(self, problem: PushTrajectory, end: torch.Tensor, body: torch.Tensor | None):
+        """A collision-free straight push ending at ``end``, and whether one was found.
+
+        The pushed body (and every body its swept path runs into, transitively) slides back along
+        the push by the pusher travel, keeping a gap of d̂/2 to the pusher so that the contact
+        is active in the first linearisation; the other bodies stay put. A candidate whose guess
+        overlaps anyway — the pushed object would have had to come from inside a neighbour — is
+        reported infeasible without iterating.
+        """
+        B, h, n = end.shape[0], problem.h, problem.bodies
+        d = problem.direction
+        travel = problem.displacement.norm(dim=-1)
+        d_hat = self.sim.params.contact_distance
+        frac = torch.arange(h + 1, dtype=end.dtype) / h  # (h+1,)
+        back = travel[:, None] * (1 - frac[None]) - d_hat / 2 * (frac[None] == 0)  # pusher gap d̂ then d̂/2
+        pushed = torch.zeros(B, n, dtype=torch.bool)
+        if body is not None:
+            pushed[torch.arange(B), body] = True
+        else:  # continuous: the bodies the pusher's straight path would sweep
+            pushed[:, 1:] = True
+        poses = end[:, None, :, :3].expand(B, h + 1, n, 3).clone()
+        for _ in range(n):
+            poses = end[:, None, :, :3].expand(B, h + 1, n, 3).clone()
+            shift = -(back[:, :, None, None] * d[:, None, None, :]) * pushed[:, None, :, None]
+            poses[..., :2] += shift
+            hits = self._hit_bodies(poses, pushed)
+            if not (hits & ~pushed).any():
+                break
+            pushed |= hits
+        q = problem.action_start(poses[:, 0], torch.arange(B))
+        path = q[:, None] + frac[None, :, None] * problem.displacement[:, None]
+        poses[:, :, 0, :2], poses[:, :, 0, 2] = path, 0.0
+        v = problem.pack(poses, q)
+        plausible = problem.valid(v, torch.arange(B))
+        return v, plausible
+
+    def _hit_bodies(self, poses: torch.Tensor, pushed: torch.Tensor) -> torch.Tensor:
+        """``(B, N)`` bodies overlapping a pushed body at some stage (and ahead of it)."""
+        B, S, n, _ = poses.shape
+        state = torch.cat([poses, torch.zeros_like(poses)], -1).flatten(0, 1)
+        hit_pairs = overlapping_pairs(self.sim, state).reshape(B, S, -1).any(1)  # (B, P)
+        i, j = self.sim.scene.collision_pairs.unbind(-1)
+        hits = torch.zeros(B, n, dtype=torch.bool)
+        objects = (i > 0) & (j > 0)
+        ii, jj = i[objects], j[objects]
+        hp = hit_pairs[:, objects]
+        for col, (a, b) in enumerate(zip(ii.tolist(), jj.tolist())):
+            hits[:, b] |= hp[:, col] & pushed[:, a]
+            hits[:, a] |= hp[:, col] & pushed[:, b]
+        return hits

@@ -1,0 +1,176 @@
+"""The push trajectory as a constrained problem: stage variables, constraints and their Jacobians.
+
+A push of h sub-steps is the sequence of poses p_0 … p_h ``(N, 3)`` of all bodies plus the pusher
+start q ``(2,)``. To keep the KKT system block tridiagonal, q is carried by every stage (q_k) and
+tied by copy constraints, so stage k holds ``v_k = (p_k, q_k)`` with ``n_v = 3N + 2`` entries.
+The constraints are exactly what the forward push solves (:func:`rtg.sim.drive_pusher`):
+
+- stage 0 (5 rows): the pusher sits at q_0 with angle 0, and q_0 is the action's start — the α rule
+  :func:`rtg.sim.pusher_start` at p_0 for a discrete push, the given (x, y) for a continuous one;
+- stage k = 1..h (n_v rows): ``Λ_k = ∇Ψ(p_k; p_{k-1}, c_k) = 0`` with the control ``c_k`` of the
+  forward tracking law (:func:`rtg.sim.push.tracking_control`, target ``q + (k/h)·displacement``),
+  and ``q_k − q_{k-1} = 0``;
+- the objects of p_h are the given end state: those entries are pinned, not variables.
+
+Quasi-static only (the mode the paper generates with): Λ_k then couples p_k and p_{k-1} alone.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from rtg.sim import Simulator, pusher_start
+from rtg.sim.push import tracking_control
+from rtg.sim.scenes import overlapping_pairs
+
+__all__ = ["PushTrajectory", "StageJacobians"]
+
+START_ROWS = 5  # stage-0 constraints: pusher (x, y, θ) at (q, 0), and q at the action's start
+
+
+class StageJacobians(NamedTuple):
+    """Constraints and their Jacobians, by stage (``(B, h+1, n_v)`` rows, unused rows zero)."""
+
+    value: torch.Tensor  # (B, h+1, n_v) constraint values
+    own: torch.Tensor  # (B, h+1, n_v, n_v) ∂E_k/∂v_k
+    previous: torch.Tensor  # (B, h, n_v, n_v) ∂E_k/∂v_{k-1}, k = 1..h
+
+
+class PushTrajectory:
+    """The constraint function of a batch of pushes that must end at given object poses.
+
+    Args:
+        sim: the env's simulator (quasi-static).
+        end_state: ``(B, N, 6)`` states the pushes must produce.
+        displacement: ``(B, 2)`` pusher displacement of each push.
+        substeps: h.
+        body: ``(B,)`` pushed body of a discrete action (its start follows the α rule), or None.
+        start: ``(B, 2)`` fixed pusher start of a continuous action, or None.
+    """
+
+    def __init__(self, sim: Simulator, end_state: torch.Tensor, displacement: torch.Tensor, substeps: int,
+                 body: torch.Tensor | None = None, start: torch.Tensor | None = None):
+        if sim.mode != "quasi_static":
+            raise ValueError("the reverse push trajectory needs a quasi_static simulator (paper App. E)")
+        if (body is None) == (start is None):
+            raise ValueError("give exactly one of body (discrete push) or start (continuous push)")
+        self.sim, self.h = sim, int(substeps)
+        self.batch, self.bodies = end_state.shape[0], sim.num_bodies
+        self.nv = 3 * self.bodies + 2
+        self.end = end_state[..., :3].to(sim.dtype)
+        self.displacement = displacement.to(sim.dtype)
+        self.direction = self.displacement / self.displacement.norm(dim=-1, keepdim=True)
+        self.body, self.start = body, None if start is None else start.to(sim.dtype)
+        pinned = torch.zeros(self.h + 1, self.nv, dtype=torch.bool)
+        pinned[self.h, 3:3 * self.bodies] = True  # the objects' end poses are given
+        self.pinned = pinned
+        rows = torch.ones(self.h + 1, self.nv, dtype=torch.bool)
+        rows[0, START_ROWS:] = False
+        self.rows = rows  # which constraint slots are real
+
+    # ------------------------------------------------------------------ layout
+    def poses(self, v: torch.Tensor) -> torch.Tensor:
+        """``(B, h+1, N, 3)`` poses of stage variables ``v (B, h+1, n_v)``."""
+        return v[..., :3 * self.bodies].unflatten(-1, (self.bodies, 3))
+
+    def pack(self, poses: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """Stage variables from poses ``(B, h+1, N, 3)`` and a start ``(B, 2)`` copied to every stage."""
+        return torch.cat([poses.flatten(-2), q[:, None].expand(-1, self.h + 1, 2)], -1)
+
+    def action_start(self, p0: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """``(b, 2)`` where the actions ``idx`` start the pusher, given the poses ``p0 (b, N, 3)``."""
+        if self.start is not None:
+            return self.start[idx]
+        state = torch.cat([p0, torch.zeros_like(p0)], -1)
+        return pusher_start(self.sim, state, self.body[idx], self.direction[idx])
+
+    def valid(self, v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """``(b,)`` whether every stage of ``v`` is collision-free (exact separating-axis test)."""
+        p = self.poses(v)
+        state = torch.cat([p, torch.zeros_like(p)], -1).flatten(0, 1)
+        hit = overlapping_pairs(self.sim, state).any(-1).reshape(v.shape[0], -1).any(-1)
+        return ~hit & torch.isfinite(v).all(-1).all(-1)
+
+    # ------------------------------------------------------------------ constraints
+    def constraints(self, v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """``(b, h+1, n_v)`` constraint values of problems ``idx`` (zeros in unused slots)."""
+        return self._evaluate(v, idx, jacobians=False).value
+
+    def jacobians(self, v: torch.Tensor, idx: torch.Tensor) -> StageJacobians:
+        """Constraint values and their stage Jacobians at ``v`` for problems ``idx``."""
+        return self._evaluate(v, idx, jacobians=True)
+
+    def _evaluate(self, v: torch.Tensor, idx: torch.Tensor, jacobians: bool) -> StageJacobians:
+        B, h, N, nv = v.shape[0], self.h, self.bodies, self.nv
+        p, q = self.poses(v), v[..., 3 * N:]
+        value = v.new_zeros(B, h + 1, nv)
+        own = v.new_zeros(B, h + 1, nv, nv) if jacobians else None
+        prev = v.new_zeros(B, h, nv, nv) if jacobians else None
+
+        # stage 0: pusher at (q0, 0) and q0 at the action's start
+        start, d_start = self._start_and_jacobian(p[:, 0], idx, jacobians)
+        value[:, 0, :2] = p[:, 0, 0, :2] - q[:, 0]
+        value[:, 0, 2] = p[:, 0, 0, 2]
+        value[:, 0, 3:5] = q[:, 0] - start
+        if jacobians:
+            eye2 = torch.eye(2, dtype=v.dtype)
+            own[:, 0, :3, :3] = torch.eye(3, dtype=v.dtype)
+            own[:, 0, :2, 3 * N:] = -eye2
+            own[:, 0, 3:5, 3 * N:] = eye2
+            own[:, 0, 3:5, :3 * N] = -d_start
+
+        # stages 1..h: the forward step's optimality conditions and the copied start
+        k = torch.arange(1, h + 1, dtype=v.dtype)
+        p_next, p_cur = p[:, 1:].reshape(B * h, N, 3), p[:, :-1].reshape(B * h, N, 3)
+        q_cur = q[:, :-1].reshape(B * h, 2)
+        frac = (k / h).repeat(B)[:, None]
+        disp = self.displacement[idx].repeat_interleave(h, 0)
+        if jacobians:
+            lam, d_next, d_cur, d_q = self._residual_jacobians(p_next, p_cur, q_cur, frac, disp)
+            own[:, 1:, :3 * N, :3 * N] = d_next.reshape(B, h, 3 * N, 3 * N)
+            prev[:, :, :3 * N, :3 * N] = d_cur.reshape(B, h, 3 * N, 3 * N)
+            prev[:, :, :3 * N, 3 * N:] = d_q.reshape(B, h, 3 * N, 2)
+            eye2 = torch.eye(2, dtype=v.dtype)
+            own[:, 1:, 3 * N:, 3 * N:] = eye2
+            prev[:, :, 3 * N:, 3 * N:] = -eye2
+        else:
+            lam = self._residual(p_next, p_cur, q_cur, frac, disp)
+        value[:, 1:, :3 * N] = lam.reshape(B, h, 3 * N)
+        value[:, 1:, 3 * N:] = q[:, 1:] - q[:, :-1]
+        if jacobians:  # pinned entries are not variables
+            own = own.masked_fill(self.pinned[None, :, None, :], 0.0)
+            prev = prev.masked_fill(self.pinned[None, :-1, None, :], 0.0)
+        return StageJacobians(value, own, prev)
+
+    def _control(self, p_cur, q_cur, frac, disp):
+        target = torch.cat([q_cur + frac * disp, torch.zeros_like(q_cur[:, :1])], -1)
+        state = torch.cat([p_cur, torch.zeros_like(p_cur)], -1)
+        return tracking_control(self.sim, state, target)
+
+    def _residual(self, p_next, p_cur, q_cur, frac, disp):
+        control = self._control(p_cur, q_cur, frac, disp)
+        return self.sim.residual(p_next, p_cur, p_cur, control)
+
+    def _residual_jacobians(self, p_next, p_cur, q_cur, frac, disp):
+        """Λ, its exact Hessian in p_next (closed form), and ∂Λ/∂(p_cur, q) by reverse-mode autodiff."""
+        lam, d_next = self.sim.residual(p_next, p_cur.detach(), p_cur.detach(),
+                                        self._control(p_cur, q_cur, frac, disp).detach(), hessian="exact")
+        pc, qc = p_cur.detach().clone().requires_grad_(True), q_cur.detach().clone().requires_grad_(True)
+        with torch.enable_grad():
+            out = self._residual(p_next.detach(), pc, qc, frac, disp)
+            n = out.shape[-1]
+            eye = torch.eye(n, dtype=out.dtype)[:, None, :].expand(n, *out.shape)
+            g_p, g_q = torch.autograd.grad(out, (pc, qc), grad_outputs=eye, is_grads_batched=True)
+        rows = out.shape[0]
+        return (lam, d_next, g_p.reshape(n, rows, n).transpose(0, 1), g_q.reshape(n, rows, 2).transpose(0, 1))
+
+    def _start_and_jacobian(self, p0: torch.Tensor, idx: torch.Tensor, jacobians: bool):
+        if not jacobians or self.start is not None:
+            return self.action_start(p0, idx), p0.new_zeros(p0.shape[0], 2, 3 * self.bodies)
+        x = p0.detach().clone().requires_grad_(True)
+        with torch.enable_grad():
+            start = self.action_start(x, idx)
+            rows = [torch.autograd.grad(start[:, r].sum(), x, retain_graph=r == 0)[0] for r in range(2)]
+        return start.detach(), torch.stack(rows, 1).flatten(-2)

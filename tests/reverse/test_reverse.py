@@ -1,0 +1,104 @@
+"""The reverse simulator: constraints against the forward simulator, finite differences, replay."""
+
+import torch
+from tensordict import TensorDict
+
+import rtg
+from rtg.envs import decode_discrete
+from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
+from rtg.sim import pusher_start
+from rtg.sim.push import tracking_control
+
+f64 = torch.float64
+
+
+def _isolated_push(physics=None, action=0, seed=1):
+    """A state with object 1 far from the others, and the push of object 1 from it."""
+    env = rtg.make_env("gathering", num_envs=1, seed=0, physics=physics or {})
+    s0 = env.task.sample_initial_states(1, torch.Generator().manual_seed(seed))
+    s0[:, 2:, 0] += 20.0
+    td = env.reset(TensorDict({"state": s0}, [1]), set_state=True)
+    td["action"] = torch.tensor([action])
+    return env, s0, env.step(td)["next", "state"]
+
+
+def _forward_trajectory(env, s0, action):
+    """Sub-step poses of the forward push (torch backend), in the reverse problem's layout."""
+    sim = env.sim
+    body, angle = decode_discrete(torch.tensor([action]), 6)
+    d = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    start = pusher_start(sim, s0, body, d)
+    x = s0.clone()
+    x[:, 0, :2], x[:, 0, 2:] = start, 0.0
+    poses = [x[:, :, :3]]
+    for k in range(1, 11):
+        target = torch.cat([start + (k / 10) * 2.0 * d, torch.zeros(1, 1, dtype=f64)], -1)
+        x = sim.step(x, tracking_control(sim, x, target))
+        poses.append(x[:, :, :3])
+    end = torch.cat([x[..., :3], torch.zeros_like(x[..., :3])], -1)
+    problem = PushTrajectory(sim, end, 2.0 * d, 10, body=body)
+    return problem, problem.pack(torch.stack(poses, 1), start)
+
+
+def test_a_forward_push_satisfies_the_reverse_constraints():
+    env, s0, _ = _isolated_push()
+    problem, v = _forward_trajectory(env, s0, 0)
+    c = problem.constraints(v, torch.arange(1))
+    assert c.abs().max() < 1e-6  # the forward Newton tolerance
+
+
+def test_stage_jacobians_match_finite_differences():
+    env, s0, _ = _isolated_push(physics={"friction": 0.0})
+    problem, v = _forward_trajectory(env, s0, 0)
+    idx = torch.arange(1)
+    jac = problem.jacobians(v, idx)
+    eps = 1e-6
+    for k, j in [(0, 3), (0, 5), (3, 0), (3, 4), (5, 3 * 7), (9, 1)]:
+        vp, vm = v.clone(), v.clone()
+        vp[0, k, j] += eps
+        vm[0, k, j] -= eps
+        fd = (problem.constraints(vp, idx) - problem.constraints(vm, idx)) / (2 * eps)
+        assert torch.allclose(fd[0, k], jac.own[0, k, :, j], rtol=1e-4, atol=1e-3), (k, j)
+        if k < 10:
+            assert torch.allclose(fd[0, k + 1], jac.previous[0, k, :, j], rtol=1e-4, atol=1e-3), (k, j)
+
+
+def test_reversing_a_forward_push_recovers_a_predecessor_that_replays_exactly():
+    for physics in ({"friction": 0.0}, {}):
+        env, s0, s1 = _isolated_push(physics)
+        out = ReverseSimulator(env).reverse(s1, torch.tensor([0]))
+        assert bool(out["converged"][0]) and STATUS[int(out["status"][0])] == "converged"
+        assert float(out["constraint_violation"][0]) <= 1e-9
+        assert float(out["gap"][0]) < 1e-6
+        assert (out["prev_state"][0, 1:, :3] - s0[0, 1:, :3]).abs().max() < 1e-5
+        # the replayed transition is env.step from prev_state, bit for bit
+        td = env.reset(TensorDict({"state": out["prev_state"]}, [1]), set_state=True)
+        td["action"] = torch.tensor([0])
+        assert torch.equal(env.step(td)["next", "state"], out["replayed_state"])
+
+
+def test_an_object_boxed_in_behind_is_infeasible_and_never_overlaps():
+    env = rtg.make_env("gathering", num_envs=1, seed=0)
+    s = env.task.sample_initial_states(1, torch.Generator().manual_seed(2))
+    s[:, 3:, 0] += 30.0
+    s[:, 1, :3] = torch.tensor([0.0, 0.0, 0.0], dtype=f64)  # the unit square
+    s[:, 2, :3] = torch.tensor([-1.06, 0.0, 0.0], dtype=f64)  # the disk, right behind it along -x
+    out = ReverseSimulator(env).reverse(s, torch.tensor([0]))  # object 1 pushed along +x
+    assert STATUS[int(out["status"][0])] == "infeasible" and not bool(out["converged"][0])
+    assert not env.task.overlaps(out["prev_state"]).any() and torch.isfinite(out["prev_state"]).all()
+
+
+def test_batched_candidates_equal_one_by_one_and_thomas_equals_cyclic():
+    env = rtg.make_env("gathering", num_envs=1, seed=0, physics={"friction": 0.0})
+    goal = env.task.sample_goal_states(1, torch.Generator().manual_seed(0))
+    actions = torch.tensor([1, 2, 20])
+    states = goal.expand(3, -1, -1).clone()
+    rs = ReverseSimulator(env, SQPOptions(max_iterations=40))
+    batched = rs.reverse(states, actions)
+    for k in range(3):
+        one = rs.reverse(states[k:k + 1], actions[k:k + 1])
+        assert one["status"][0] == batched["status"][k]
+        assert torch.allclose(one["prev_state"][0], batched["prev_state"][k], atol=1e-8)
+    cyclic = ReverseSimulator(env, SQPOptions(max_iterations=40, method="cyclic")).reverse(states, actions)
+    assert torch.equal(cyclic["status"], batched["status"])
+    assert torch.allclose(cyclic["prev_state"], batched["prev_state"], atol=1e-6)
