@@ -19,7 +19,7 @@ from rtg.reverse.sqp import STATUS, SQPOptions, StagedProblem, solve_sqp
 from rtg.reverse.trajectory import PushTrajectory
 from rtg.sim.scenes import PARKED, overlapping_pairs
 
-__all__ = ["ReverseSimulator", "STATUS"]
+__all__ = ["STATUS", "ReverseSimulator"]
 
 
 class ReverseSimulator:
@@ -136,8 +136,13 @@ class ReverseSimulator:
         pushed = torch.zeros(B, n, dtype=torch.bool)
         if body is not None:
             pushed[torch.arange(B), body] = True
-        else:  # continuous: the bodies the pusher's straight path would sweep
-            pushed[:, 1:] = True
+        else:  # continuous: the bodies the pusher touches where its path ends
+            probe = end.clone()
+            probe[:, 0, :2] = problem.start + problem.displacement + 2 * d_hat * d
+            probe[:, 0, 2:] = 0.0
+            i, j = self.sim.scene.collision_pairs.unbind(-1)
+            touching = overlapping_pairs(self.sim, probe) & (i == 0)
+            pushed[:, j[(i == 0)]] = touching[:, i == 0]
         poses = end[:, None, :, :3].expand(B, h + 1, n, 3).clone()
         for _ in range(n):
             poses = end[:, None, :, :3].expand(B, h + 1, n, 3).clone()

@@ -19,14 +19,15 @@ The merit's directional derivative uses the linearised constraints, ``gᵀΔv + 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import torch
 
 from rtg.linalg import block_tridiag_solve
 
-__all__ = ["SQPOptions", "SQPResult", "STATUS", "solve_sqp"]
+__all__ = ["STATUS", "SQPOptions", "SQPResult", "StagedProblem", "solve_sqp"]
 
 STATUS = ("converged", "infeasible", "iteration_cap")
 

@@ -12,7 +12,7 @@ Example:
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -20,7 +20,13 @@ from rtg.sim.geometry import Polygon, polygons_overlap, rectangle, regular_polyg
 from rtg.sim.scene import Hinge, Scene
 
 __all__ = [
-    "PARKED", "pusher_polygon", "mixed_scene", "hinged_chain", "random_placements", "place_bodies", "overlapping_pairs",
+    "PARKED",
+    "hinged_chain",
+    "mixed_scene",
+    "overlapping_pairs",
+    "place_bodies",
+    "pusher_polygon",
+    "random_placements",
 ]
 
 PARKED = (50.0, 50.0)  # where the pusher waits between pushes: far from every object
@@ -55,11 +61,22 @@ def hinged_chain(links: int = 6, length: float = 0.9, width: float = 0.4) -> Sce
 
 
 def overlapping_pairs(sim, state: torch.Tensor, clearance: float = 0.0) -> torch.Tensor:
-    """``(B, P)`` True where collision pair p is closer than ``clearance`` (exact SAT)."""
-    world = sim.world_vertices(state)
-    mask = sim.scene.vertex_mask
-    i, j = sim.scene.collision_pairs.unbind(-1)
-    return polygons_overlap(world[:, i], mask[i], world[:, j], mask[j], tol=clearance)
+    """``(B, P)`` True where collision pair p is closer than ``clearance`` (exact SAT).
+
+    Only pairs whose bounding circles come within ``clearance`` are tested; the others cannot overlap.
+    """
+    scene = sim.scene
+    i, j = scene.collision_pairs.unbind(-1)
+    centres = state[..., :2].to(torch.float64)
+    reach = (scene.radius[i] + scene.radius[j] + clearance).to(centres)
+    near = (centres[:, i] - centres[:, j]).norm(dim=-1) < reach  # (B, P)
+    hit = torch.zeros_like(near)
+    b, k = near.nonzero(as_tuple=True)
+    if b.numel():
+        vi = transform_points(scene.vertices[i[k]].to(centres), state[b, i[k], :3].to(centres))
+        vj = transform_points(scene.vertices[j[k]].to(centres), state[b, j[k], :3].to(centres))
+        hit[b, k] = polygons_overlap(vi, scene.vertex_mask[i[k]], vj, scene.vertex_mask[j[k]], tol=clearance)
+    return hit
 
 
 def random_placements(

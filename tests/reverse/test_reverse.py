@@ -102,3 +102,4 @@ def test_batched_candidates_equal_one_by_one_and_thomas_equals_cyclic():
     cyclic = ReverseSimulator(env, SQPOptions(max_iterations=40, method="cyclic")).reverse(states, actions)
     assert torch.equal(cyclic["status"], batched["status"])
     assert torch.allclose(cyclic["prev_state"], batched["prev_state"], atol=1e-6)
+
