@@ -143,7 +143,6 @@ class ReverseSimulator:
             i, j = self.sim.scene.collision_pairs.unbind(-1)
             touching = overlapping_pairs(self.sim, probe) & (i == 0)
             pushed[:, j[(i == 0)]] = touching[:, i == 0]
-        poses = end[:, None, :, :3].expand(B, h + 1, n, 3).clone()
         for _ in range(n):
             poses = end[:, None, :, :3].expand(B, h + 1, n, 3).clone()
             shift = -(back[:, :, None, None] * d[:, None, None, :]) * pushed[:, None, :, None]

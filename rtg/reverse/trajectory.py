@@ -57,7 +57,7 @@ class PushTrajectory:
         if (body is None) == (start is None):
             raise ValueError("give exactly one of body (discrete push) or start (continuous push)")
         self.sim, self.h = sim, int(substeps)
-        self.batch, self.bodies = end_state.shape[0], sim.num_bodies
+        self.bodies = sim.num_bodies
         self.nv = 3 * self.bodies + 2
         self.end = end_state[..., :3].to(sim.dtype)
         self.displacement = displacement.to(sim.dtype)
