@@ -154,17 +154,18 @@ class PushTrajectory:
         return self.sim.residual(p_next, p_cur, p_cur, control)
 
     def _residual_jacobians(self, p_next, p_cur, q_cur, frac, disp):
-        """Λ, its exact Hessian in p_next (closed form), and ∂Λ/∂(p_cur, q) by reverse-mode autodiff."""
-        lam, d_next = self.sim.residual(p_next, p_cur.detach(), p_cur.detach(),
-                                        self._control(p_cur, q_cur, frac, disp).detach(), hessian="exact")
+        """Λ, its exact Hessian in p_next (closed form), and ∂Λ/∂(p_cur, q) by reverse-mode autodiff,
+        from one evaluation of the residual."""
         pc, qc = p_cur.detach().clone().requires_grad_(True), q_cur.detach().clone().requires_grad_(True)
         with torch.enable_grad():
-            out = self._residual(p_next.detach(), pc, qc, frac, disp)
-            n = out.shape[-1]
-            eye = torch.eye(n, dtype=out.dtype)[:, None, :].expand(n, *out.shape)
-            g_p, g_q = torch.autograd.grad(out, (pc, qc), grad_outputs=eye, is_grads_batched=True)
-        rows = out.shape[0]
-        return (lam, d_next, g_p.reshape(n, rows, n).transpose(0, 1), g_q.reshape(n, rows, 2).transpose(0, 1))
+            control = self._control(pc, qc, frac, disp)
+            lam, d_next = self.sim.residual(p_next.detach(), pc, pc, control, hessian="exact")
+            n = lam.shape[-1]
+            eye = torch.eye(n, dtype=lam.dtype)[:, None, :].expand(n, *lam.shape)
+            g_p, g_q = torch.autograd.grad(lam, (pc, qc), grad_outputs=eye, is_grads_batched=True)
+        rows = lam.shape[0]
+        return (lam.detach(), d_next.detach(), g_p.reshape(n, rows, n).transpose(0, 1),
+                g_q.reshape(n, rows, 2).transpose(0, 1))
 
     def _start_and_jacobian(self, p0: torch.Tensor, idx: torch.Tensor, jacobians: bool):
         if not jacobians or self.start is not None:
