@@ -64,12 +64,11 @@ def block_tridiag_solve(
     """
     upper, vector = _check(diag, lower, rhs, upper, method, shift, refine)
     f = rhs[..., None] if vector else rhs
-    solver = _cyclic if (method == "cyclic" or (method == "auto" and diag.is_cuda)) else _thomas
-    factor_diag = diag if shift is None else diag + torch.diag_embed(shift)
-    x = solver(factor_diag, lower, upper, f)
-    for _ in range(refine):
-        residual = f - block_tridiag_matmul(diag, lower, x, upper)
-        x = x + solver(factor_diag, lower, upper, residual)
+    factorise = _cyclic if (method == "cyclic" or (method == "auto" and diag.is_cuda)) else _thomas
+    solve = factorise(diag if shift is None else diag + torch.diag_embed(shift), lower, upper)
+    x = solve(f)
+    for _ in range(refine):  # against the unshifted matrix, reusing the factorisation
+        x = x + solve(f - block_tridiag_matmul(diag, lower, x, upper))
     return x[..., 0] if vector else x
 
 
@@ -117,41 +116,48 @@ def _lu(a):
     return lu, pivots
 
 
-def _thomas(diag, lower, upper, f):
-    """Block LU: ``S_0 = D_0``, ``S_k = D_k - L_{k-1} S_{k-1}⁻¹ U_{k-1}``; then two sweeps."""
+def _thomas(diag, lower, upper):
+    """Block LU: ``S_0 = D_0``, ``S_k = D_k - L_{k-1} S_{k-1}⁻¹ U_{k-1}``; returns the two-sweep solve."""
     n = diag.shape[-3]
-    factors, g = [], []
-    lu = _lu(diag[..., 0, :, :])
-    factors.append(lu)
-    g.append(torch.linalg.lu_solve(*lu, f[..., 0, :, :]))
+    factors = [_lu(diag[..., 0, :, :])]
     w = []  # S_k⁻¹ U_k
     for k in range(1, n):
         w.append(torch.linalg.lu_solve(*factors[-1], upper[..., k - 1, :, :]))
-        s = diag[..., k, :, :] - lower[..., k - 1, :, :] @ w[-1]
-        lu = _lu(s)
-        factors.append(lu)
-        g.append(torch.linalg.lu_solve(*lu, f[..., k, :, :] - lower[..., k - 1, :, :] @ g[-1]))
-    x = [g[-1]]
-    for k in range(n - 2, -1, -1):
-        x.append(g[k] - w[k] @ x[-1])
-    return torch.stack(x[::-1], -3)
+        factors.append(_lu(diag[..., k, :, :] - lower[..., k - 1, :, :] @ w[-1]))
+
+    def solve(f):
+        g = [torch.linalg.lu_solve(*factors[0], f[..., 0, :, :])]
+        for k in range(1, n):
+            g.append(torch.linalg.lu_solve(*factors[k], f[..., k, :, :] - lower[..., k - 1, :, :] @ g[-1]))
+        x = [g[-1]]
+        for k in range(n - 2, -1, -1):
+            x.append(g[k] - w[k] @ x[-1])
+        return torch.stack(x[::-1], -3)
+
+    return solve
 
 
-def _cyclic(diag, lower, upper, f):
-    """Odd-even reduction on a system padded to 2^m - 1 blocks (identity ghost blocks)."""
+def _cyclic(diag, lower, upper):
+    """Odd-even reduction on a system padded to 2^m - 1 blocks (identity ghost blocks); returns the
+    solve (each call reduces again: the reduction transforms the right-hand side with the blocks)."""
     n, b = diag.shape[-3], diag.shape[-1]
     size = 1
     while size < n:
         size = 2 * size + 1
-    if size > n:
-        pad = size - n
+    pad = size - n
+    if pad:
         eye = torch.eye(b, dtype=diag.dtype, device=diag.device).expand(*diag.shape[:-3], pad, b, b)
         zeros = torch.zeros_like(eye)
         diag = torch.cat([diag, eye], -3)
         lower = torch.cat([lower, zeros], -3)
         upper = torch.cat([upper, zeros], -3)
-        f = torch.cat([f, torch.zeros(*f.shape[:-3], pad, *f.shape[-2:], dtype=f.dtype, device=f.device)], -3)
-    return _reduce(diag, lower, upper, f)[..., :n, :, :]
+
+    def solve(f):
+        if pad:
+            f = torch.cat([f, f.new_zeros(*f.shape[:-3], pad, *f.shape[-2:])], -3)
+        return _reduce(diag, lower, upper, f)[..., :n, :, :]
+
+    return solve
 
 
 def _reduce(diag, lower, upper, f):

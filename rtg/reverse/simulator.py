@@ -30,6 +30,9 @@ class ReverseSimulator:
         options: :class:`~rtg.reverse.sqp.SQPOptions` (iteration cap, tolerances, KKT method).
         objective_weight: weight of the paper's Eq. 6 term ``Σ_i x_0^i · d`` (bodies moved back
             along the push); with as many constraints as unknowns it only breaks ties in the merit.
+        backend: how the constraints are evaluated: ``"auto"``, ``"torch"`` (the differentiable
+            reference) or ``"compiled"`` (the forward push's numba kernels; see
+            :mod:`rtg.reverse.trajectory`).
 
     Example:
         >>> import torch, rtg
@@ -41,7 +44,8 @@ class ReverseSimulator:
         ['constraint_violation', 'converged', 'gap', 'iterations']
     """
 
-    def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float = 1e-3):
+    def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float = 1e-3,
+                 backend: str = "auto"):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":
@@ -50,11 +54,13 @@ class ReverseSimulator:
         self.options = options or SQPOptions()
         self.objective_weight = float(objective_weight)
         self.substeps = env.dynamics.substeps
+        self.backend = backend
 
     def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False) -> TensorDict:
         """Predecessors of ``state (..., N, 6)`` under ``action`` (``(...)`` discrete or ``(..., 4)`` continuous).
 
-        Returns a TensorDict with the leading shape: ``prev_state``, ``replayed_state``, ``gap``
+        Returns a TensorDict with the leading shape: ``prev_state``, ``replayed_state``,
+        ``push_valid`` (whether the action's pusher start was collision-free at ``prev_state``), ``gap``
         (mean object-centre distance between replay and ``state``), ``converged``, ``status``
         (index into :data:`STATUS`), ``iterations``, ``constraint_violation`` (‖E‖∞) and
         ``controls`` (the tracking controls of the optimised trajectory, ``(h, 3)``); with
@@ -72,11 +78,12 @@ class ReverseSimulator:
             body, angle = decode_discrete(action, n - 1)
             direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
             disp = self.env.push_stride * direction
-            problem = PushTrajectory(self.sim, flat, disp, self.substeps, body=body)
+            problem = PushTrajectory(self.sim, flat, disp, self.substeps, body=body, backend=self.backend)
         else:
             action = torch.as_tensor(action, dtype=torch.float64).expand(*lead, 4).reshape(-1, 4)
             body, disp = None, action[:, 2:]
-            problem = PushTrajectory(self.sim, flat, disp, self.substeps, start=action[:, :2])
+            problem = PushTrajectory(self.sim, flat, disp, self.substeps, start=action[:, :2],
+                                     backend=self.backend)
         v0, plausible = self._initial_guess(problem, flat, body)
         gradient = torch.zeros_like(v0)
         objects = slice(3, 3 * n)
@@ -89,11 +96,12 @@ class ReverseSimulator:
         prev = torch.zeros_like(flat)
         prev[:, :, :3] = p[:, 0]
         prev[:, 0, :3] = torch.tensor([*PARKED, 0.0], dtype=prev.dtype)
-        replayed = self._replay(prev, action, body, disp, discrete)
+        replayed, push_valid = self._replay(prev, action, body, disp, discrete)
         gap = (replayed[:, 1:, :2] - flat[:, 1:, :2]).norm(dim=-1).mean(-1)
         converged = result.status == STATUS.index("converged")
         out = {
-            "prev_state": prev, "replayed_state": replayed, "gap": gap, "converged": converged,
+            "prev_state": prev, "replayed_state": replayed, "push_valid": push_valid, "gap": gap,
+            "converged": converged,
             "status": result.status, "iterations": result.iterations, "constraint_violation": result.violation,
             "controls": self._controls(problem, result.v),
         }
@@ -108,8 +116,8 @@ class ReverseSimulator:
         dyn = self.env.dynamics
         if discrete:
             angle = torch.atan2(disp[:, 1], disp[:, 0])
-            return dyn.discrete(prev, body, angle).state
-        return dyn.continuous(prev, action[:, :2], action[:, 2:]).state
+            return dyn.discrete(prev, body, angle)
+        return dyn.continuous(prev, action[:, :2], action[:, 2:])
 
     def _controls(self, problem: PushTrajectory, v: torch.Tensor) -> torch.Tensor:
         B, h, N = v.shape[0], problem.h, problem.bodies

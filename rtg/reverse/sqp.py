@@ -125,10 +125,11 @@ def solve_sqp(problem: StagedProblem, v0: torch.Tensor, options: SQPOptions = SQ
                                                      c_lin.abs().sum((-1, -2)), eta[idx], options)
         lo, hi = options.damping_range
         full = accepted & (alpha == 1) & (scale == 1)
-        rho[idx] = torch.where(full, rho[idx] / 3, torch.where(accepted, rho[idx], rho[idx] * 10)).clamp(lo, hi)
         v[idx] = torch.where(accepted[:, None, None], v_new, v[idx])
         iterations[idx] += 1
         violation[idx] = torch.where(accepted, c_new.abs().amax((-1, -2)), violation[idx])
+        shrunk = torch.minimum(rho[idx] / 3, violation[idx])  # ρ ≲ ‖E‖: the damped step converges quadratically
+        rho[idx] = torch.where(full, shrunk, torch.where(accepted, rho[idx], rho[idx] * 10)).clamp(lo, hi)
         history.append(violation.clone())
         failures[idx] = torch.where(accepted, 0, failures[idx] + 1)
         c1 = torch.where(accepted, c_new.abs().sum((-1, -2)), c_norm)

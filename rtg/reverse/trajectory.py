@@ -13,6 +13,11 @@ The constraints are exactly what the forward push solves (:func:`rtg.sim.drive_p
 - the objects of p_h are the given end state: those entries are pinned, not variables.
 
 Quasi-static only (the mode the paper generates with): Λ_k then couples p_k and p_{k-1} alone.
+
+Two backends evaluate the sub-step rows: ``"torch"`` (the reference: the simulator's own residual,
+cross Jacobians by reverse-mode autodiff) and ``"compiled"`` (:mod:`rtg.reverse.compiled`: the
+compiled forward push's kernels, ~10× faster); ``"auto"`` picks ``"compiled"`` where the compiled
+forward push applies, so the constraints are then exactly the equations forward replay solves.
 """
 
 from __future__ import annotations
@@ -21,8 +26,9 @@ from typing import NamedTuple
 
 import torch
 
+from rtg.reverse.compiled import compiled_model, stage_residuals, trajectory_overlaps
 from rtg.sim import Simulator, pusher_start
-from rtg.sim.push import tracking_control
+from rtg.sim.push import BACKENDS, compiled_applies, tracking_control
 from rtg.sim.scenes import overlapping_pairs
 
 __all__ = ["PushTrajectory", "StageJacobians"]
@@ -48,14 +54,21 @@ class PushTrajectory:
         substeps: h.
         body: ``(B,)`` pushed body of a discrete action (its start follows the α rule), or None.
         start: ``(B, 2)`` fixed pusher start of a continuous action, or None.
+        backend: ``"auto"``, ``"torch"`` or ``"compiled"`` (see the module notes).
     """
 
     def __init__(self, sim: Simulator, end_state: torch.Tensor, displacement: torch.Tensor, substeps: int,
-                 body: torch.Tensor | None = None, start: torch.Tensor | None = None):
+                 body: torch.Tensor | None = None, start: torch.Tensor | None = None, backend: str = "auto"):
         if sim.mode != "quasi_static":
             raise ValueError("the reverse push trajectory needs a quasi_static simulator (paper App. E)")
         if (body is None) == (start is None):
             raise ValueError("give exactly one of body (discrete push) or start (continuous push)")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "compiled" and not compiled_applies(sim):
+            raise ValueError("backend 'compiled' needs what the compiled forward push needs (quasi_static, "
+                             "float64, CPU, 'ipc' barrier, exact Hessian)")
+        self.compiled = compiled_model(sim) if backend != "torch" and compiled_applies(sim) else None
         self.sim, self.h = sim, int(substeps)
         self.bodies = sim.num_bodies
         self.nv = 3 * self.bodies + 2
@@ -89,9 +102,13 @@ class PushTrajectory:
     def valid(self, v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         """``(b,)`` whether every stage of ``v`` is collision-free (exact separating-axis test)."""
         p = self.poses(v)
+        finite = torch.isfinite(v).all(-1).all(-1)
+        if self.compiled is not None:
+            hit = torch.from_numpy(trajectory_overlaps(self.compiled[0], p.detach().numpy()))
+            return ~hit & finite
         state = torch.cat([p, torch.zeros_like(p)], -1).flatten(0, 1)
         hit = overlapping_pairs(self.sim, state).any(-1).reshape(v.shape[0], -1).any(-1)
-        return ~hit & torch.isfinite(v).all(-1).all(-1)
+        return ~hit & finite
 
     # ------------------------------------------------------------------ constraints
     def constraints(self, v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -122,27 +139,35 @@ class PushTrajectory:
             own[:, 0, 3:5, :3 * N] = -d_start
 
         # stages 1..h: the forward step's optimality conditions and the copied start
-        k = torch.arange(1, h + 1, dtype=v.dtype)
-        p_next, p_cur = p[:, 1:].reshape(B * h, N, 3), p[:, :-1].reshape(B * h, N, 3)
-        q_cur = q[:, :-1].reshape(B * h, 2)
-        frac = (k / h).repeat(B)[:, None]
-        disp = self.displacement[idx].repeat_interleave(h, 0)
+        lam, d_next, d_cur, d_q = self._stage_rows(p, q, idx, jacobians)
         if jacobians:
-            lam, d_next, d_cur, d_q = self._residual_jacobians(p_next, p_cur, q_cur, frac, disp)
             own[:, 1:, :3 * N, :3 * N] = d_next.reshape(B, h, 3 * N, 3 * N)
             prev[:, :, :3 * N, :3 * N] = d_cur.reshape(B, h, 3 * N, 3 * N)
             prev[:, :, :3 * N, 3 * N:] = d_q.reshape(B, h, 3 * N, 2)
             eye2 = torch.eye(2, dtype=v.dtype)
             own[:, 1:, 3 * N:, 3 * N:] = eye2
             prev[:, :, 3 * N:, 3 * N:] = -eye2
-        else:
-            lam = self._residual(p_next, p_cur, q_cur, frac, disp)
         value[:, 1:, :3 * N] = lam.reshape(B, h, 3 * N)
         value[:, 1:, 3 * N:] = q[:, 1:] - q[:, :-1]
         if jacobians:  # pinned entries are not variables
             own = own.masked_fill(self.pinned[None, :, None, :], 0.0)
             prev = prev.masked_fill(self.pinned[None, :-1, None, :], 0.0)
         return StageJacobians(value, own, prev)
+
+    def _stage_rows(self, p: torch.Tensor, q: torch.Tensor, idx: torch.Tensor, jacobians: bool):
+        """Λ_k of sub-steps 1..h and (with ``jacobians``) ∂Λ_k/∂p_k, ∂Λ_k/∂p_{k-1}, ∂Λ_k/∂q."""
+        if self.compiled is not None:
+            out = stage_residuals(*self.compiled, p.detach().numpy(), q.detach().numpy(),
+                                  self.displacement[idx].numpy(), jacobians)
+            return tuple(None if a is None else torch.from_numpy(a) for a in out)
+        B, h, N = p.shape[0], self.h, self.bodies
+        p_next, p_cur = p[:, 1:].reshape(B * h, N, 3), p[:, :-1].reshape(B * h, N, 3)
+        q_cur = q[:, :-1].reshape(B * h, 2)
+        frac = (torch.arange(1, h + 1, dtype=p.dtype) / h).repeat(B)[:, None]
+        disp = self.displacement[idx].repeat_interleave(h, 0)
+        if jacobians:
+            return self._residual_jacobians(p_next, p_cur, q_cur, frac, disp)
+        return self._residual(p_next, p_cur, q_cur, frac, disp), None, None, None
 
     def _control(self, p_cur, q_cur, frac, disp):
         target = torch.cat([q_cur + frac * disp, torch.zeros_like(q_cur[:, :1])], -1)

@@ -18,7 +18,7 @@ import math
 import numba as nb
 import numpy as np
 
-__all__ = ["drive_pusher_compiled"]
+__all__ = ["compiled_model", "drive_pusher_compiled"]
 
 _JIT = dict(cache=True)
 
@@ -188,6 +188,27 @@ def _broad_phase(p, model, stencils):
 
 
 @nb.njit(**_JIT)
+def _friction(p, fric, nfric, slip, grad, hess, order, g6, h6):
+    """Lagged friction (rows of ``fric``: i, j, vertex, contact point, tangent, normal force, mu);
+    returns its value and accumulates its gradient and exact Hessian when ``order`` asks."""
+    value = 0.0
+    for f in range(nfric):
+        i, j = int(fric[f, 0]), int(fric[f, 1])
+        rx, ry = _offset(p, i, fric[f, 2], fric[f, 3], j, fric[f, 4], fric[f, 5])
+        tx, ty = fric[f, 6], fric[f, 7]
+        u = tx * rx + ty * ry
+        f0, f1, f2 = _mollifier(abs(u), slip)
+        scale = fric[f, 9] * fric[f, 8]
+        value += scale * f0
+        if order >= 1:
+            gu = scale * f1 * (1.0 if u > 0 else (-1.0 if u < 0 else 0.0))
+            hu = scale * f2
+            _two_point(p, i, fric[f, 2], fric[f, 3], j, fric[f, 4], fric[f, 5], grad, hess, order,
+                       gu * tx, gu * ty, hu * tx * tx, hu * tx * ty, hu * ty * ty, g6, h6)
+    return value
+
+
+@nb.njit(**_JIT)
 def _energy(p, p0, force, model, fric, nfric, grad, hess, order):
     """Ψ at poses p (N, 3), accumulating the gradient and exact Hessian when ``order`` asks."""
     (verts, nverts, mass, moment, radius, pairs, pair_mu, joints, anchors,
@@ -225,19 +246,7 @@ def _energy(p, p0, force, model, fric, nfric, grad, hess, order):
         if e == np.inf:
             return np.inf
         value += e
-    for f in range(nfric):  # lagged friction: i, j, vertex, contact point, tangent, normal force, mu
-        i, j = int(fric[f, 0]), int(fric[f, 1])
-        rx, ry = _offset(p, i, fric[f, 2], fric[f, 3], j, fric[f, 4], fric[f, 5])
-        tx, ty = fric[f, 6], fric[f, 7]
-        u = tx * rx + ty * ry
-        f0, f1, f2 = _mollifier(abs(u), slip)
-        scale = fric[f, 9] * fric[f, 8]
-        value += scale * f0
-        if order >= 1:
-            gu = scale * f1 * (1.0 if u > 0 else (-1.0 if u < 0 else 0.0))
-            hu = scale * f2
-            _two_point(p, i, fric[f, 2], fric[f, 3], j, fric[f, 4], fric[f, 5], grad, hess, order,
-                       gu * tx, gu * ty, hu * tx * tx, hu * tx * ty, hu * ty * ty, g6, h6)
+    value += _friction(p, fric, nfric, slip, grad, hess, order, g6, h6)
     for h in range(joints.shape[0]):  # hinges
         i, j = joints[h, 0], joints[h, 1]
         rx, ry = _offset(p, i, anchors[h, 0, 0], anchors[h, 0, 1], j, anchors[h, 1, 0], anchors[h, 1, 1])
@@ -423,6 +432,32 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
     return iterations, converged
 
 
+@nb.njit(**_JIT)
+def max_friction_stencils(model):
+    """An upper bound on the lagged friction stencils of one scene (rows of its ``fric`` array)."""
+    return 2 * model[5].shape[0] * model[0].shape[1] + 1
+
+
+@nb.njit(**_JIT)
+def tracking_force(p0, tx, ty, params, m0, i0, force):
+    """The bounded pusher force of the tracking law (:func:`rtg.sim.push.tracking_control`) into
+    ``force (3,)``: the pusher's own damping gradient at the target ``(tx, ty, 0)``, through the tanh
+    bound. Returns a bitmask of the saturated components (bit a set: component a is at its bound)."""
+    dt, kd, force_bound, torque_bound = params[0], params[1], params[2], params[3]
+    limit = math.tanh(10.0)
+    fx = kd * m0 / dt**2 * (tx - p0[0, 0])
+    fy = kd * m0 / dt**2 * (ty - p0[0, 1])
+    ft = kd * i0 / dt**2 * math.sin(0.0 - p0[0, 2])
+    saturated = 0
+    for a, (fv, bound) in enumerate(((fx, force_bound), (fy, force_bound), (ft, torque_bound))):
+        ratio = fv / bound
+        if abs(ratio) >= limit:
+            saturated |= 1 << a
+        raw = math.atanh(min(max(ratio, -limit), limit))
+        force[a] = bound * math.tanh(raw)
+    return saturated
+
+
 @nb.njit(parallel=True, cache=True)
 def _drive_batch(state, start, disp, substeps, model, params, options, out, iterations, converged, overlaps):
     """All pushes of a batch; each element runs its sub-steps sequentially, elements in parallel.
@@ -431,10 +466,9 @@ def _drive_batch(state, start, disp, substeps, model, params, options, out, iter
     2 if its output does (which the solver's invariants rule out).
     """
     bsz, n = state.shape[0], state.shape[1]
-    dt, kd, force_bound, torque_bound = params[0], params[1], params[2], params[3]
-    limit = math.tanh(10.0)
+    dt = params[0]
     m0, i0 = model[2][0], model[3][0]
-    max_fric = 2 * model[5].shape[0] * model[0].shape[1] + 1
+    max_fric = max_friction_stencils(model)
     for e in nb.prange(bsz):
         p0 = state[e, :, :3].copy()
         vel = state[e, :, 3:].copy()
@@ -449,13 +483,7 @@ def _drive_batch(state, start, disp, substeps, model, params, options, out, iter
         conv = True
         for k in range(1, substeps + 1):
             tx, ty = start[e, 0] + k / substeps * disp[e, 0], start[e, 1] + k / substeps * disp[e, 1]
-            # tracking control (quasi-static): the pusher's own damping gradient at the target
-            fx = kd * m0 / dt**2 * (tx - p0[0, 0])
-            fy = kd * m0 / dt**2 * (ty - p0[0, 1])
-            ft = kd * i0 / dt**2 * math.sin(0.0 - p0[0, 2])
-            for a, (fv, bound) in enumerate(((fx, force_bound), (fy, force_bound), (ft, torque_bound))):
-                raw = math.atanh(min(max(fv / bound, -limit), limit))
-                force[a] = bound * math.tanh(raw)
+            tracking_force(p0, tx, ty, params, m0, i0, force)
             pm = p0 - dt * vel
             nfric = _lag_friction(p0, model, fric)
             it, ok = _solve_step(p0, pm, force, model, fric, nfric, options, p1)
@@ -471,16 +499,9 @@ def _drive_batch(state, start, disp, substeps, model, params, options, out, iter
         converged[e] = conv
 
 
-def drive_pusher_compiled(sim, state: np.ndarray, start: np.ndarray, disp: np.ndarray, substeps: int):
-    """Run :func:`rtg.sim.drive_pusher`'s sub-steps for ``state (B, N, 6)`` (pusher already placed).
-
-    Returns ``(state, iterations, converged)`` as numpy arrays.
-
-    Raises:
-        ValueError: if an input state has overlapping bodies.
-        RuntimeError: if an output state does (a bug, never hidden).
-    """
-    st, prm, opt = sim.tensors, sim.params, sim.newton
+def compiled_model(sim) -> tuple[tuple, np.ndarray]:
+    """The scene and physics constants of ``sim`` as the numba kernels take them: ``(model, params)``."""
+    st, prm = sim.tensors, sim.params
     verts = st.vertices.double().cpu().numpy()
     nverts = st.vertex_mask.sum(1).cpu().numpy().astype(np.int64)
     pairs = st.collision_pairs.cpu().numpy().astype(np.int64)
@@ -491,6 +512,20 @@ def drive_pusher_compiled(sim, state: np.ndarray, start: np.ndarray, disp: np.nd
              prm.dt, prm.damping, prm.contact_stiffness, prm.contact_distance**2, prm.friction_slip,
              prm.joint_stiffness, prm.contact_distance)
     params = np.array([prm.dt, prm.damping, prm.force_bound, prm.torque_bound])
+    return model, params
+
+
+def drive_pusher_compiled(sim, state: np.ndarray, start: np.ndarray, disp: np.ndarray, substeps: int):
+    """Run :func:`rtg.sim.drive_pusher`'s sub-steps for ``state (B, N, 6)`` (pusher already placed).
+
+    Returns ``(state, iterations, converged)`` as numpy arrays.
+
+    Raises:
+        ValueError: if an input state has overlapping bodies.
+        RuntimeError: if an output state does (a bug, never hidden).
+    """
+    model, params = compiled_model(sim)
+    st, opt = sim.tensors, sim.newton
     tol = opt.tolerance  # the compiled path runs in float64 only
     max_travel = min(opt.max_step, 0.5 * float(st.inradius.min()))
     options = np.array([opt.max_iterations, tol, max_travel, opt.max_rotation, opt.max_line_search], dtype=np.float64)

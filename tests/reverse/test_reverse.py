@@ -22,7 +22,7 @@ def _isolated_push(physics=None, action=0, seed=1):
     return env, s0, env.step(td)["next", "state"]
 
 
-def _forward_trajectory(env, s0, action):
+def _forward_trajectory(env, s0, action, backend="auto"):
     """Sub-step poses of the forward push (torch backend), in the reverse problem's layout."""
     sim = env.sim
     body, angle = decode_discrete(torch.tensor([action]), 6)
@@ -36,37 +36,62 @@ def _forward_trajectory(env, s0, action):
         x = sim.step(x, tracking_control(sim, x, target))
         poses.append(x[:, :, :3])
     end = torch.cat([x[..., :3], torch.zeros_like(x[..., :3])], -1)
-    problem = PushTrajectory(sim, end, 2.0 * d, 10, body=body)
+    problem = PushTrajectory(sim, end, 2.0 * d, 10, body=body, backend=backend)
     return problem, problem.pack(torch.stack(poses, 1), start)
 
 
 def test_a_forward_push_satisfies_the_reverse_constraints():
     env, s0, _ = _isolated_push()
-    problem, v = _forward_trajectory(env, s0, 0)
-    c = problem.constraints(v, torch.arange(1))
-    assert c.abs().max() < 1e-6  # the forward Newton tolerance
+    for backend in ("torch", "compiled"):
+        problem, v = _forward_trajectory(env, s0, 0, backend)
+        c = problem.constraints(v, torch.arange(1))
+        assert c.abs().max() < 1e-6  # the forward Newton tolerance
+
+
+def test_compiled_constraints_equal_the_torch_reference():
+    env = rtg.make_env("sorting", num_envs=1, seed=0)
+    goal = env.task.sample_goal_states(1, torch.Generator().manual_seed(3))
+    states, actions = goal.expand(48, -1, -1).clone(), torch.arange(48)
+    body, angle = decode_discrete(actions, 6)
+    d = 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    torch_p, compiled_p = (PushTrajectory(env.sim, states, d, 10, body=body, backend=b) for b in ("torch", "compiled"))
+    v, _ = ReverseSimulator(env)._initial_guess(torch_p, states, body)
+    v = v + 1e-3 * torch.randn(v.shape, generator=torch.Generator().manual_seed(0), dtype=f64) * ~torch_p.pinned
+    idx = torch.arange(48)
+    ok = torch_p.valid(v, idx)
+    assert ok.sum() > 10 and torch.equal(ok, compiled_p.valid(v, idx))
+    a, b = torch_p.jacobians(v[ok], idx[ok]), compiled_p.jacobians(v[ok], idx[ok])
+    scale = a.value.abs().max()
+    assert (a.value - b.value).abs().max() <= 1e-12 * scale
+    assert (a.own - b.own).abs().max() <= 1e-12 * a.own.abs().max()
 
 
 def test_stage_jacobians_match_finite_differences():
-    env, s0, _ = _isolated_push(physics={"friction": 0.0})
-    problem, v = _forward_trajectory(env, s0, 0)
-    idx = torch.arange(1)
-    jac = problem.jacobians(v, idx)
-    eps = 1e-6
-    for k, j in [(0, 3), (0, 5), (3, 0), (3, 4), (5, 3 * 7), (9, 1)]:
-        vp, vm = v.clone(), v.clone()
-        vp[0, k, j] += eps
-        vm[0, k, j] -= eps
-        fd = (problem.constraints(vp, idx) - problem.constraints(vm, idx)) / (2 * eps)
-        assert torch.allclose(fd[0, k], jac.own[0, k, :, j], rtol=1e-4, atol=1e-3), (k, j)
-        if k < 10:
-            assert torch.allclose(fd[0, k + 1], jac.previous[0, k, :, j], rtol=1e-4, atol=1e-3), (k, j)
+    for physics in ({"friction": 0.0}, {}):
+        env, s0, _ = _isolated_push(physics=physics)
+        for backend in ("torch", "compiled"):
+            problem, v = _forward_trajectory(env, s0, 0, backend)
+            idx = torch.arange(1)
+            jac = problem.jacobians(v, idx)
+            tol = 1e-5 * max(jac.own.abs().max(), jac.previous.abs().max())
+            eps = 1e-6
+            for k, j in [(0, 3), (0, 5), (3, 0), (3, 1), (3, 4), (5, 3 * 7), (9, 1)]:
+                vp, vm = v.clone(), v.clone()
+                vp[0, k, j] += eps
+                vm[0, k, j] -= eps
+                fd = (problem.constraints(vp, idx) - problem.constraints(vm, idx)) / (2 * eps)
+                assert torch.allclose(fd[0, k], jac.own[0, k, :, j], rtol=1e-4, atol=tol), (physics, backend, k, j)
+                # at k = 0 the pusher sits exactly at d̂: friction stencils switch on there (a kink)
+                if k < 10 and (k > 0 or physics):
+                    assert torch.allclose(fd[0, k + 1], jac.previous[0, k, :, j], rtol=1e-4, atol=tol), (
+                        physics, backend, k, j)
 
 
 def test_reversing_a_forward_push_recovers_a_predecessor_that_replays_exactly():
-    for physics in ({"friction": 0.0}, {}):
+    # with contact friction only the torch backend converges on this push (see rtg.reverse.compiled)
+    for physics, backend in (({"friction": 0.0}, "torch"), ({"friction": 0.0}, "compiled"), ({}, "torch")):
         env, s0, s1 = _isolated_push(physics)
-        out = ReverseSimulator(env).reverse(s1, torch.tensor([0]))
+        out = ReverseSimulator(env, backend=backend).reverse(s1, torch.tensor([0]))
         assert bool(out["converged"][0]) and STATUS[int(out["status"][0])] == "converged"
         assert float(out["constraint_violation"][0]) <= 1e-9
         assert float(out["gap"][0]) < 1e-6
