@@ -17,6 +17,7 @@ from rtg.envs.dynamics import decode_discrete
 from rtg.envs.push_env import PushEnv
 from rtg.reverse.sqp import STATUS, SQPOptions, StagedProblem, solve_sqp
 from rtg.reverse.trajectory import PushTrajectory
+from rtg.sim import drive_pusher
 from rtg.sim.scenes import PARKED, overlapping_pairs
 
 __all__ = ["STATUS", "ReverseSimulator"]
@@ -45,7 +46,7 @@ class ReverseSimulator:
     """
 
     def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float = 1e-3,
-                 backend: str = "auto"):
+                 backend: str = "auto", settle: bool = True):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":
@@ -54,7 +55,7 @@ class ReverseSimulator:
         self.options = options or SQPOptions()
         self.objective_weight = float(objective_weight)
         self.substeps = env.dynamics.substeps
-        self.backend = backend
+        self.backend, self.settle = backend, settle
 
     def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False) -> TensorDict:
         """Predecessors of ``state (..., N, 6)`` under ``action`` (``(...)`` discrete or ``(..., 4)`` continuous).
@@ -164,7 +165,42 @@ class ReverseSimulator:
         poses[:, :, 0, :2], poses[:, :, 0, 2] = path, 0.0
         v = problem.pack(poses, q)
         plausible = problem.valid(v, torch.arange(B))
+        if self.settle:
+            settled = self._settled(problem, end, poses, q, pushed)
+            better = problem.valid(settled, torch.arange(B))
+            v[better] = settled[better]
+            plausible |= better
         return v, plausible
+
+    def _settled(self, problem: PushTrajectory, end: torch.Tensor, poses: torch.Tensor, q: torch.Tensor,
+                 pushed: torch.Tensor) -> torch.Tensor:
+        """The straight-push guess made dynamically consistent: the push is simulated forward with
+        only the pushed bodies present (the others parked far away), and each pushed body's
+        simulated path, with the pusher's, is translated and turned so that it ends at its given pose.
+        Every sub-step then satisfies the forward conditions up to those offsets and the bodies left out."""
+        B, n = end.shape[0], problem.bodies
+        joints = self.sim.scene.joint_bodies
+        for _ in range(joints.shape[0]):  # a hinged body moves with its whole chain
+            linked = pushed[:, joints[:, 0]] | pushed[:, joints[:, 1]]
+            pushed = pushed.clone()
+            pushed[:, joints[:, 0]] |= linked
+            pushed[:, joints[:, 1]] |= linked
+        alone = torch.zeros_like(end)
+        alone[:, :, :3] = poses[:, 0]
+        far = torch.tensor(PARKED, dtype=end.dtype) + 10.0 * torch.arange(1, n + 1, dtype=end.dtype)[:, None]
+        alone[:, :, :2] = torch.where(pushed[..., None], alone[:, :, :2], far)
+        out = drive_pusher(self.sim, alone, q, problem.displacement, problem.h)
+        traj = out.trajectory.clone()  # (B, h+1, n, 3)
+        offset = end[:, :, :3] - traj[:, -1]
+        offset[..., 2] = torch.atan2(torch.sin(offset[..., 2]), torch.cos(offset[..., 2]))
+        lead = torch.where(pushed.any(-1), pushed.float().argmax(-1), torch.zeros(B, dtype=torch.long))
+        lead_shift = offset[torch.arange(B), lead, :2]  # the pusher follows the first pushed body
+        settled = end[:, None, :, :3].expand_as(traj).clone()
+        moved = traj + offset[:, None]
+        settled = torch.where(pushed[:, None, :, None], moved, settled)
+        settled[:, :, 0] = traj[:, :, 0]
+        settled[:, :, 0, :2] += lead_shift[:, None]
+        return problem.pack(settled, q + lead_shift)
 
     def _hit_bodies(self, poses: torch.Tensor, pushed: torch.Tensor) -> torch.Tensor:
         """``(B, N)`` bodies overlapping a pushed body at some stage (and ahead of it)."""

@@ -57,7 +57,7 @@ class SQPOptions:
     feasibility_bound: float = 1e-6
     max_step: float = 0.1
     max_line_search: int = 12
-    stall_iterations: int = 15
+    stall_iterations: int = 4
     damping: float = 1e-2
     damping_range: tuple[float, float] = (1e-12, 1e6)
     refine: int = 1

@@ -459,8 +459,10 @@ def tracking_force(p0, tx, ty, params, m0, i0, force):
 
 
 @nb.njit(parallel=True, cache=True)
-def _drive_batch(state, start, disp, substeps, model, params, options, out, iterations, converged, overlaps):
+def _drive_batch(state, start, disp, substeps, model, params, options, out, poses, iterations, converged, overlaps):
     """All pushes of a batch; each element runs its sub-steps sequentially, elements in parallel.
+
+    ``poses[e, k]`` receives the poses after sub-step k (k = 0: the input).
 
     ``overlaps[e]`` is 1 if the input state of element e overlaps (then it is not simulated) and
     2 if its output does (which the solver's invariants rule out).
@@ -475,7 +477,9 @@ def _drive_batch(state, start, disp, substeps, model, params, options, out, iter
         if _overlap(p0, model):
             overlaps[e] = 1
             out[e] = state[e]
+            poses[e, :] = p0
             continue
+        poses[e, 0] = p0
         p1 = np.empty((n, 3))
         fric = np.zeros((max_fric, 10))
         force = np.empty(3)
@@ -491,6 +495,7 @@ def _drive_batch(state, start, disp, substeps, model, params, options, out, iter
             conv = conv and ok
             vel = (p1 - p0) / dt
             p0 = p1.copy()
+            poses[e, k] = p0
         out[e, :, :3] = p0
         out[e, :, 3:] = 0.0
         if _overlap(p0, model):
@@ -518,7 +523,8 @@ def compiled_model(sim) -> tuple[tuple, np.ndarray]:
 def drive_pusher_compiled(sim, state: np.ndarray, start: np.ndarray, disp: np.ndarray, substeps: int):
     """Run :func:`rtg.sim.drive_pusher`'s sub-steps for ``state (B, N, 6)`` (pusher already placed).
 
-    Returns ``(state, iterations, converged)`` as numpy arrays.
+    Returns ``(state, poses, iterations, converged)`` as numpy arrays; ``poses (B, substeps + 1, N, 3)``
+    holds the poses after every sub-step (index 0: the input).
 
     Raises:
         ValueError: if an input state has overlapping bodies.
@@ -530,14 +536,15 @@ def drive_pusher_compiled(sim, state: np.ndarray, start: np.ndarray, disp: np.nd
     max_travel = min(opt.max_step, 0.5 * float(st.inradius.min()))
     options = np.array([opt.max_iterations, tol, max_travel, opt.max_rotation, opt.max_line_search], dtype=np.float64)
     out = np.empty_like(state)
+    poses = np.empty((state.shape[0], int(substeps) + 1, state.shape[1], 3))
     iterations = np.zeros(state.shape[0], dtype=np.int64)
     converged = np.zeros(state.shape[0], dtype=np.bool_)
     overlaps = np.zeros(state.shape[0], dtype=np.int64)
     _drive_batch(np.ascontiguousarray(state), np.ascontiguousarray(start), np.ascontiguousarray(disp), int(substeps),
-                 model, params, options, out, iterations, converged, overlaps)
+                 model, params, options, out, poses, iterations, converged, overlaps)
     if (overlaps == 1).any():
         raise ValueError(f"state has overlapping bodies in batch elements {np.nonzero(overlaps == 1)[0].tolist()}")
     if (overlaps == 2).any():
         raise RuntimeError(f"compiled push returned overlapping bodies in batch elements "
                            f"{np.nonzero(overlaps == 2)[0].tolist()}")
-    return out, iterations, converged
+    return out, poses, iterations, converged

@@ -48,6 +48,7 @@ class PushResult(NamedTuple):
     valid: torch.Tensor  # (...,) False where the pusher start overlapped a body (state unchanged)
     newton_iterations: torch.Tensor  # (...,) Newton iterations summed over the sub-steps
     converged: torch.Tensor  # (...,) every sub-step converged
+    trajectory: torch.Tensor  # (..., substeps + 1, N, 3) poses after every sub-step (0: pusher placed)
 
 
 def push(
@@ -219,23 +220,31 @@ def drive_pusher(
     iterations = torch.zeros(s.shape[0], dtype=torch.long, device=s.device)
     converged = torch.zeros(s.shape[0], dtype=torch.bool, device=s.device)
     if compiled and backend != "torch":
-        out, its, conv = drive_pusher_compiled(sim, s[rows].numpy(), start[rows].numpy(), disp[rows].numpy(), substeps)
-        x, iterations[rows], converged[rows] = torch.from_numpy(out), torch.from_numpy(its), torch.from_numpy(conv)
+        out, poses, its, conv = drive_pusher_compiled(sim, s[rows].numpy(), start[rows].numpy(), disp[rows].numpy(),
+                                                      substeps)
+        x, poses = torch.from_numpy(out), torch.from_numpy(poses)
+        iterations[rows], converged[rows] = torch.from_numpy(its), torch.from_numpy(conv)
     else:
         x, x_start, x_disp = s[rows], start[rows], disp[rows]
         converged[rows] = True
         zeros = torch.zeros_like(x_start[:, :1])
+        poses = [x[..., :3]]
         for k in range(1, substeps + 1 if rows.numel() else 1):
             target = torch.cat([x_start + (k / substeps) * x_disp, zeros], -1)
             x, info = sim.step(x, tracking_control(sim, x, target), return_info=True)
+            poses.append(x[..., :3])
             iterations[rows] += info.iterations
             converged[rows] &= info.converged
+        poses = torch.stack(poses, 1) if rows.numel() else x.new_zeros(0, substeps + 1, n, 3)
         if sim.mode == "quasi_static":
             x = torch.cat([x[..., :3], torch.zeros_like(x[..., 3:])], -1)
+    trajectory = state.reshape(-1, 1, n, 6)[..., :3].expand(-1, substeps + 1, n, 3).clone()
+    trajectory[rows] = poses.to(trajectory)
     s = state.reshape(-1, n, 6).clone()
     s[rows] = x
     return PushResult(s.reshape(*lead, n, 6), start.reshape(*lead, 2), valid.reshape(lead),
-                      iterations.reshape(lead), converged.reshape(lead))
+                      iterations.reshape(lead), converged.reshape(lead),
+                      trajectory.reshape(*lead, substeps + 1, n, 3))
 
 
 def pusher_overlaps(sim: Simulator, s: torch.Tensor) -> torch.Tensor:
