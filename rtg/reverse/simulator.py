@@ -97,7 +97,7 @@ class ReverseSimulator:
         prev = torch.zeros_like(flat)
         prev[:, :, :3] = p[:, 0]
         prev[:, 0, :3] = torch.tensor([*PARKED, 0.0], dtype=prev.dtype)
-        replayed, push_valid = self._replay(prev, action, body, disp, discrete)
+        replayed, push_valid = self._replay(prev, action, discrete)
         gap = (replayed[:, 1:, :2] - flat[:, 1:, :2]).norm(dim=-1).mean(-1)
         converged = result.status == STATUS.index("converged")
         out = {
@@ -113,11 +113,11 @@ class ReverseSimulator:
         return TensorDict(out, batch_size=[flat.shape[0]]).reshape(*lead) if lead else TensorDict(
             {k: v[0] for k, v in out.items()}, batch_size=[])
 
-    def _replay(self, prev, action, body, disp, discrete):
+    def _replay(self, prev, action, discrete):
+        """The env's own push from ``prev``: decoded exactly as ``PushEnv._step`` decodes it."""
         dyn = self.env.dynamics
         if discrete:
-            angle = torch.atan2(disp[:, 1], disp[:, 0])
-            return dyn.discrete(prev, body, angle)
+            return dyn.discrete(prev, *decode_discrete(action, self.sim.num_bodies - 1))
         return dyn.continuous(prev, action[:, :2], action[:, 2:])
 
     def _controls(self, problem: PushTrajectory, v: torch.Tensor) -> torch.Tensor:

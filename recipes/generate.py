@@ -1,0 +1,52 @@
+"""Generate an RTG dataset: beam search backwards from goal states (paper §4.3, Algorithm 1).
+
+    python recipes/generate.py --task gathering --transitions 49144 --out data/gathering
+
+Rounds of ``--pairs`` (goal, target initial state) pairs are searched and written as shards;
+round r uses seed (``--seed``, r), so the dataset is reproducible, and rerunning the command
+after an interruption resumes after the last finished round (a larger ``--transitions``
+extends it). Writes under ``--out``: ``metadata.json`` (config, counts, statistics),
+``shards/``, ``summary.txt``, ``replay_gap.png`` (the replay-gap histogram, paper Fig. 16) and
+``trajectory.png`` / ``trajectory.gif`` (the deepest generated chain, played forward into the goal).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import rtg
+from rtg.search import load_dataset
+from rtg.search.figures import chain, save_chain, save_gap_histogram
+from rtg.search.generate import generate_dataset, summary_table
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", choices=rtg.TASKS, default="gathering")
+    parser.add_argument("--transitions", type=int, default=49144, help="stop once the dataset holds this many")
+    parser.add_argument("--out", type=Path, default=Path("data/gathering"))
+    parser.add_argument("--breadth", type=int, default=4, help="B: nodes kept per pair and depth")
+    parser.add_argument("--depth", type=int, default=16, help="d_max: reverse steps at most")
+    parser.add_argument("--min-improvement", type=float, default=0.0, help="δr: a pair stops below this gain")
+    parser.add_argument("--gap-tolerance", type=float, default=0.02)
+    parser.add_argument("--pairs", type=int, default=8, help="pairs searched together in one round")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    try:
+        meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,
+                                args.gap_tolerance, args.pairs, args.seed)
+    except ValueError as err:
+        parser.error(str(err))
+    text = summary_table(meta)
+    (args.out / "summary.txt").write_text(text)
+    print(text)
+    data = load_dataset(args.out, args.task)
+    save_gap_histogram(data, args.out / "replay_gap.png", args.gap_tolerance)
+    env = rtg.make_env(args.task)
+    save_chain(env.task, chain(data, args.gap_tolerance), args.out / "trajectory")
+    print(f"wrote {args.out}/metadata.json, summary.txt, replay_gap.png, trajectory.png/.gif")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,9 @@
+"""Reverse Trajectory Generation: beam search backwards from goals, and the dataset it writes."""
+
+from rtg.search.beam import SearchStats, beam_search, rank, transitions
+from rtg.search.dataset import FORMAT_VERSION, load_dataset, read_metadata
+from rtg.search.generate import generate_dataset
+
+__all__ = [
+    "FORMAT_VERSION", "SearchStats", "beam_search", "generate_dataset", "load_dataset", "rank", "read_metadata", "transitions",
+]

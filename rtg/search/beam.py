@@ -1,0 +1,203 @@
+"""Reverse Trajectory Generation by beam search (paper §4.3, Algorithm 1).
+
+Backwards from goal states s_T towards target initial states s0*: at every depth all active nodes of
+all pairs, times all actions, go to the reverse simulator in one batched call; every generated
+transition is kept (Algorithm 1, line 12) — it is the *forward-replayed* one, so it is a true
+transition of the environment even when the optimiser missed; the candidates that are genuine
+predecessors (converged, and replay within ``gap_tolerance`` of the node) are ranked by
+``r(s) = ‖s − s0*‖_M`` (object centres only) and the best ``breadth`` of each pair become its next
+active nodes. A pair stops at ``depth`` or when its best rank improves by less than
+``min_improvement`` (line 16), so the best rank it keeps never gets worse.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict
+
+from rtg.envs.push_env import PushEnv
+from rtg.reverse import ReverseSimulator
+
+__all__ = ["SearchStats", "beam_search", "rank", "transitions"]
+
+
+def rank(state: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """``‖s − s0*‖_M``: Euclidean distance between the stacked object centres of ``state`` and ``target``.
+
+    Example:
+        >>> import torch
+        >>> s, t = torch.zeros(3, 6), torch.zeros(3, 6)
+        >>> t[1:, 0] = 3.0                        # both objects 3 away along x (body 0, the pusher, is ignored)
+        >>> round(float(rank(s, t)), 4)
+        4.2426
+    """
+    return (state[..., 1:, :2] - target[..., 1:, :2]).flatten(-2).norm(dim=-1)
+
+
+def transitions(env: PushEnv, state: torch.Tensor, action: torch.Tensor, next_state: torch.Tensor) -> TensorDict:
+    """Transitions ``(state, action) → next_state`` in the layout ``env.step`` writes (TorchRL).
+
+    Keys: ``observation``, ``state``, ``action`` and ``("next", observation | state | reward | done |
+    terminated | truncated)``; the reward and ``terminated`` are the task's success of ``next_state``.
+    """
+    task = env.task
+    success = task.reward(next_state)[:, None]
+    return TensorDict({
+        "observation": task.observation(state), "state": state, "action": action,
+        "next": {"observation": task.observation(next_state), "state": next_state,
+                 "reward": success.to(torch.float32), "done": success.clone(), "terminated": success,
+                 "truncated": torch.zeros_like(success)},
+    }, batch_size=[state.shape[0]])
+
+
+@dataclass
+class SearchStats:
+    """What a search did: counts per depth, how far the beams got, solver effort and wall time."""
+
+    expansions: int = 0  # nodes expanded (each into every action)
+    candidates: int = 0  # reverse-simulator candidates
+    wall_s: float = 0.0
+    reverse_s: float = 0.0  # inside ReverseSimulator.reverse
+    initial_rank: list[float] = field(default_factory=list)  # per pair: r(s_T)
+    best_rank: list[float] = field(default_factory=list)  # per pair: best rank of a kept node
+    best_rank_by_depth: list[list[float]] = field(default_factory=list)  # per depth, per pair, after selection
+    depth_reached: list[int] = field(default_factory=list)  # per pair
+    transitions_per_depth: list[int] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)  # SQP iterations of every candidate
+    gaps: list[float] = field(default_factory=list)  # replay gap of every converged candidate
+
+    def closed_fraction(self) -> torch.Tensor:
+        """Per pair, the fraction of its initial distance ``r(s_T)`` the beam closed."""
+        initial, best = torch.tensor(self.initial_rank), torch.tensor(self.best_rank)
+        return 1 - best / initial.clamp_min(1e-12)
+
+
+def beam_search(
+    env: PushEnv,
+    goal_states: torch.Tensor,
+    target_states: torch.Tensor,
+    breadth: int = 4,
+    depth: int = 16,
+    min_improvement: float = 0.0,
+    gap_tolerance: float = 0.02,
+    reverse: ReverseSimulator | None = None,
+    max_candidates: int = 384,
+    return_stats: bool = False,
+    progress=None,
+) -> TensorDict | tuple[TensorDict, SearchStats]:
+    """Algorithm 1 for the pairs ``(goal_states[p], target_states[p])``, all pairs at once.
+
+    Args:
+        env: the discrete-action :class:`~rtg.envs.PushEnv` whose pushes are reversed.
+        goal_states: ``(P, N, 6)`` states with reward 1 (s_T).
+        target_states: ``(P, N, 6)`` initial states to search towards (s0*).
+        breadth: B, nodes kept per pair and depth (>= 1).
+        depth: d_max, reverse steps at most (>= 1).
+        min_improvement: δr; a pair stops when its best rank improves by less (>= 0).
+        gap_tolerance: a candidate is a node (expanded further) only if it converged and its
+            replay lands within this mean object-centre distance of its successor.
+        reverse: the reverse simulator (default ``ReverseSimulator(env)``).
+        max_candidates: candidates per reverse call (memory bound; results do not depend on it).
+        return_stats: also return a :class:`SearchStats`.
+        progress: optional callable ``progress(transitions_added)`` called after each reverse call.
+
+    Returns:
+        The transitions (see :func:`transitions`) plus ``depth`` (reverse steps from the goal,
+        1 = ends in s_T), ``pair``, ``gap``, ``converged``, ``rank`` (of the predecessor) and
+        ``parent`` (the row whose predecessor this transition's successor node is; -1 at depth 1),
+        so following ``parent`` from a kept node walks its chain of true transitions to the goal;
+        optionally the stats.
+
+    Example:
+        >>> import torch, rtg
+        >>> from rtg.search import beam_search
+        >>> env = rtg.make_env("gathering", seed=0)
+        >>> g = torch.Generator().manual_seed(0)
+        >>> goal, s0 = env.task.sample_goal_states(1, g), env.task.sample_initial_states(1, g)
+        >>> data = beam_search(env, goal, s0, breadth=1, depth=1)
+        >>> data.batch_size[0] > 0 and bool(data["next", "reward"].any())
+        True
+    """
+    if env.action_mode != "discrete":
+        raise ValueError("beam_search expands every discrete action; make the env with action_mode='discrete'")
+    for name, value, low in (("breadth", breadth, 1), ("depth", depth, 1), ("max_candidates", max_candidates, 1)):
+        if not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if min_improvement < 0 or gap_tolerance <= 0:
+        raise ValueError(f"min_improvement must be >= 0 and gap_tolerance > 0, got {min_improvement}, {gap_tolerance}")
+    n = env.sim.num_bodies
+    goal_states = torch.as_tensor(goal_states, dtype=torch.float64)
+    target_states = torch.as_tensor(target_states, dtype=torch.float64)
+    if goal_states.shape != target_states.shape or goal_states.shape[1:] != (n, 6):
+        raise ValueError(f"goal_states and target_states must both have shape (P, {n}, 6), got "
+                         f"{tuple(goal_states.shape)} and {tuple(target_states.shape)}")
+    if not env.task.reward(goal_states).all():
+        raise ValueError("goal_states must all have reward 1 (env.task.reward)")
+    reverse = reverse or ReverseSimulator(env)
+    stats = SearchStats()
+    t_start = time.perf_counter()
+    pairs = goal_states.shape[0]
+    actions = env.num_actions
+    nodes, node_pair = goal_states.clone(), torch.arange(pairs)
+    node_transition = torch.full((pairs,), -1)  # index in the output of the transition leading to each node
+    best = rank(goal_states, target_states)
+    stats.initial_rank = best.tolist()
+    reached = torch.zeros(pairs, dtype=torch.long)
+    out: list[TensorDict] = []
+    stored = 0
+    for d in range(1, depth + 1):
+        if nodes.shape[0] == 0:
+            break
+        states = nodes.repeat_interleave(actions, 0)
+        pair = node_pair.repeat_interleave(actions, 0)
+        parent = node_transition.repeat_interleave(actions, 0)
+        action = torch.arange(actions).repeat(nodes.shape[0])
+        result = []
+        for lo in range(0, states.shape[0], max_candidates):
+            t0 = time.perf_counter()
+            r = reverse.reverse(states[lo:lo + max_candidates], action[lo:lo + max_candidates])
+            stats.reverse_s += time.perf_counter() - t0
+            result.append(r.exclude("controls"))
+            if progress is not None:
+                progress(0)
+        res = torch.cat(result)
+        stats.expansions += nodes.shape[0]
+        stats.candidates += states.shape[0]
+        stats.iterations += res["iterations"].tolist()
+        stats.gaps += res["gap"][res["converged"]].tolist()
+        prev, replayed = res["prev_state"], res["replayed_state"]
+        true = ~env.task.overlaps(prev) & res["push_valid"]
+        node_rank = rank(prev, target_states[pair])
+        batch = transitions(env, prev[true], action[true], replayed[true])
+        batch["depth"] = torch.full((int(true.sum()),), d, dtype=torch.long)
+        for key in ("gap", "converged"):
+            batch[key] = res[key][true]
+        batch["pair"], batch["rank"], batch["parent"] = pair[true], node_rank[true], parent[true]
+        index = torch.full((states.shape[0],), -1)
+        index[true] = stored + torch.arange(int(true.sum()))
+        stored += int(true.sum())
+        out.append(batch)
+        stats.transitions_per_depth.append(batch.batch_size[0])
+        if progress is not None:
+            progress(batch.batch_size[0])
+        # Select-Top-Nodes per pair among the genuine predecessors
+        good = true & res["converged"] & (res["gap"] <= gap_tolerance)
+        keep_nodes = []
+        for p in pair[good].unique().tolist():
+            mine = (good & (pair == p)).nonzero().squeeze(-1)
+            order = mine[node_rank[mine].argsort()][:breadth]
+            if node_rank[order[0]] > best[p] - min_improvement:
+                continue  # line 16: the best rank did not improve enough; this pair stops
+            best[p], reached[p] = node_rank[order[0]], d
+            keep_nodes.append(order)
+        stats.best_rank_by_depth.append(best.tolist())
+        keep = torch.cat(keep_nodes) if keep_nodes else pair[:0]
+        nodes, node_pair, node_transition = prev[keep], pair[keep], index[keep]
+    stats.best_rank, stats.depth_reached = best.tolist(), reached.tolist()
+    stats.wall_s = time.perf_counter() - t_start
+    data = torch.cat(out) if out else transitions(env, goal_states[:0], torch.zeros(0, dtype=torch.long),
+                                                  goal_states[:0])
+    return (data, stats) if return_stats else data

@@ -1,0 +1,138 @@
+"""Dataset generation: rounds of beam searches written as resumable shards (recipes/generate.py).
+
+Work proceeds in rounds of ``pairs`` (goal state, target initial state) pairs; round r draws its
+pairs from seed ``(seed, r)``, so a dataset is reproducible and an interrupted run resumes after
+the last finished round (each round is one shard, written atomically, then recorded in
+``metadata.json``). Generation stops once the dataset holds at least ``transitions``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import rtg
+from rtg.search.beam import beam_search
+from rtg.search.dataset import finished_shards, load_dataset, read_metadata, write_metadata, write_shard
+
+__all__ = ["generate_dataset", "summary_table"]
+
+
+def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 4,
+                     depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = 0.02, pairs: int = 8,
+                     seed: int = 0, progress: bool = True) -> dict:
+    """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
+
+    Args:
+        out: dataset directory.
+        task: one of ``rtg.TASKS``.
+        transitions: stop once the dataset holds at least this many (>= 1).
+        breadth, depth, min_improvement, gap_tolerance: :func:`rtg.search.beam_search` settings
+            (the beam ablation of the paper's Figure 9 varies breadth and depth).
+        pairs: pairs searched together in one round (>= 1).
+        seed: base seed of the rounds.
+        progress: show a progress bar (transitions, rate, ETA).
+
+    Raises:
+        ValueError: if ``out`` holds a dataset of another task or made with other settings.
+    """
+    for name, value in (("transitions", transitions), ("breadth", breadth), ("depth", depth), ("pairs", pairs)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    out = Path(out)
+    config = {"task": task, "breadth": breadth, "depth": depth, "min_improvement": min_improvement,
+              "gap_tolerance": gap_tolerance, "pairs": pairs, "seed": seed}
+    if (out / "metadata.json").exists():
+        meta = read_metadata(out, task)
+        if meta["config"] != config:
+            raise ValueError(f"{out} was generated with other settings {meta['config']}, not {config}")
+    else:
+        meta = {"task": task, "rtg_version": rtg.__version__, "config": config, "rounds": []}
+    rounds = {r["round"]: r for r in meta["rounds"]}
+    done = [i for i in finished_shards(out) if i in rounds]
+    rounds = {i: rounds[i] for i in done}
+    total = sum(r["transitions"] for r in rounds.values())
+    env = rtg.make_env(task, seed=seed)
+    bar = tqdm(total=transitions, initial=min(total, transitions), unit="tr", dynamic_ncols=True, disable=not progress)
+    r = max(done, default=-1) + 1
+    while total < transitions:
+        gen = torch.Generator().manual_seed(seed * 1_000_003 + r)
+        goals = env.task.sample_goal_states(pairs, gen)
+        targets = env.task.sample_initial_states(pairs, gen)
+        bar.set_description(f"round {r}")
+        data, stats = beam_search(env, goals, targets, breadth=breadth, depth=depth, min_improvement=min_improvement,
+                                  gap_tolerance=gap_tolerance, return_stats=True, progress=bar.update)
+        write_shard(out, r, data)
+        rounds[r] = {
+            "round": r, "transitions": data.batch_size[0], "expansions": stats.expansions,
+            "candidates": stats.candidates, "wall_s": stats.wall_s, "reverse_s": stats.reverse_s,
+            "transitions_per_depth": stats.transitions_per_depth, "initial_rank": stats.initial_rank,
+            "best_rank": stats.best_rank, "depth_reached": stats.depth_reached,
+            "closed_fraction": stats.closed_fraction().tolist(),
+            "sqp_iterations_median": float(np.median(stats.iterations)),
+            "converged_fraction": len(stats.gaps) / max(stats.candidates, 1),
+        }
+        total += data.batch_size[0]
+        meta["rounds"] = [rounds[i] for i in sorted(rounds)]
+        write_metadata(out, _summarise(meta))
+        bar.set_postfix(nodes=sum(x["expansions"] for x in meta["rounds"]),
+                        rate=f"{total / sum(x['wall_s'] for x in meta['rounds']):.1f} tr/s")
+        r += 1
+    bar.close()
+    meta["rounds"] = [rounds[i] for i in sorted(rounds)]
+    meta = _summarise(meta, load_dataset(out, task))
+    write_metadata(out, meta)
+    return meta
+
+
+def _summarise(meta: dict, data=None) -> dict:
+    """Counts and statistics over all finished rounds (and over the stored transitions when given)."""
+    rounds = meta["rounds"]
+    closed = [c for r in rounds for c in r["closed_fraction"]]
+    per_depth: list[int] = []
+    for r in rounds:
+        for d, n in enumerate(r["transitions_per_depth"]):
+            per_depth += [0] * (d + 1 - len(per_depth))
+            per_depth[d] += n
+    wall = sum(r["wall_s"] for r in rounds)
+    expansions = sum(r["expansions"] for r in rounds)
+    out = {**meta, "transitions": sum(r["transitions"] for r in rounds), "pairs": len(closed),
+           "expansions": expansions, "wall_s": wall, "transitions_per_s": sum(r["transitions"] for r in rounds) / wall,
+           "wall_s_per_expansion": wall / max(expansions, 1), "transitions_per_depth": per_depth,
+           "closed_fraction_quantiles": _quantiles(closed)}
+    if data is not None:
+        gap = data["gap"][data["converged"]].double()
+        out["reward_fraction"] = float(data["next", "reward"].mean())
+        out["converged_fraction"] = float(data["converged"].double().mean())
+        out["replay_gap_quantiles_converged"] = _quantiles(gap.tolist())
+    return out
+
+
+def _quantiles(values) -> dict:
+    if not len(values):
+        return {}
+    v = torch.tensor(values, dtype=torch.float64)
+    qs = (0.1, 0.25, 0.5, 0.75, 0.9)
+    return {f"q{int(q * 100)}": float(x) for q, x in zip(qs, v.quantile(torch.tensor(qs, dtype=torch.float64)))}
+
+
+def summary_table(meta: dict) -> str:
+    q = meta["closed_fraction_quantiles"]
+    g = meta.get("replay_gap_quantiles_converged", {})
+    rows = [
+        ("task", meta["task"]), ("transitions", meta["transitions"]), ("pairs searched", meta["pairs"]),
+        ("nodes expanded", meta["expansions"]), ("wall time", f"{meta['wall_s']:.0f} s"),
+        ("transitions / s", f"{meta['transitions_per_s']:.1f}"),
+        ("wall s per expansion (48 actions)", f"{meta['wall_s_per_expansion']:.2f}"),
+        ("ending in the goal (reward 1)", f"{meta.get('reward_fraction', float('nan')):.1%}"),
+        ("converged candidates", f"{meta.get('converged_fraction', float('nan')):.1%}"),
+        ("closed fraction of r(s_T): q25 / median / q75", f"{q.get('q25', 0):.2f} / {q.get('q50', 0):.2f} / "
+                                                          f"{q.get('q75', 0):.2f}"),
+        ("replay gap (converged): median / q90", f"{g.get('q50', float('nan')):.2g} / {g.get('q90', float('nan')):.2g}"),
+        ("transitions per depth", " ".join(str(n) for n in meta["transitions_per_depth"])),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{width}}  {v}" for k, v in rows) + "\n"

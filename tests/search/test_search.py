@@ -1,0 +1,87 @@
+"""RTG beam search and its dataset: true transitions, monotone ranks, determinism, resumption."""
+
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+import rtg
+from rtg.search import beam_search, generate_dataset, load_dataset, rank
+
+SMALL = dict(breadth=2, depth=3)
+
+
+@pytest.fixture(scope="module")
+def search():
+    env = rtg.make_env("gathering", seed=0)
+    g = torch.Generator().manual_seed(0)
+    goals, targets = env.task.sample_goal_states(2, g), env.task.sample_initial_states(2, g)
+    data, stats = beam_search(env, goals, targets, return_stats=True, **SMALL)
+    return env, goals, targets, data, stats
+
+
+def test_every_stored_transition_is_what_env_step_gives(search):
+    env, *_, data, _ = search
+    n = data.batch_size[0]
+    assert n > 48
+    stepper = rtg.make_env("gathering", num_envs=n, seed=0)
+    td = stepper.reset(TensorDict({"state": data["state"]}, [n]), set_state=True)
+    td["action"] = data["action"]
+    nxt = stepper.step(td)["next"]
+    assert torch.equal(nxt["state"], data["next", "state"])
+    for key in ("observation", "reward", "terminated", "done", "truncated"):
+        assert torch.equal(nxt[key], data["next", key]), key
+    assert torch.equal(td["observation"], data["observation"])
+    assert torch.equal(data["next", "reward"][:, 0].bool(), env.task.reward(data["next", "state"]))
+    assert not env.task.overlaps(data["state"]).any() and torch.isfinite(data["state"]).all()
+    assert data["next", "reward"].any()  # depth-1 candidates that replay into the goal
+
+
+def test_kept_ranks_never_get_worse_and_chains_hold(search):
+    env, goals, targets, data, stats = search
+    history = torch.tensor([stats.initial_rank, *stats.best_rank_by_depth])
+    assert (history[1:] <= history[:-1]).all()
+    assert torch.allclose(torch.tensor(stats.best_rank), history[-1])
+    assert torch.allclose(data["rank"], rank(data["state"], targets[data["pair"]]))
+    linked = data["parent"] >= 0
+    assert torch.equal(data["depth"][linked], data["depth"][data["parent"][linked]] + 1)
+    good = linked & data["converged"] & (data["gap"] <= 0.02)
+    successor = data["state"][data["parent"][good]]
+    gap = (data["next", "state"][good][:, 1:, :2] - successor[:, 1:, :2]).norm(dim=-1).mean(-1)
+    assert torch.allclose(gap, data["gap"][good].to(gap))
+
+
+def test_a_search_is_deterministic(search):
+    env, goals, targets, data, _ = search
+    again = beam_search(env, goals, targets, **SMALL)
+    assert (again == data).all()
+
+
+def test_bad_arguments_are_named():
+    env = rtg.make_env("gathering", seed=0)
+    s = env.task.sample_goal_states(1)
+    with pytest.raises(ValueError, match="breadth"):
+        beam_search(env, s, s, breadth=0)
+    with pytest.raises(ValueError, match="reward 1"):
+        beam_search(env, env.task.sample_initial_states(1), s)
+
+
+def test_resuming_gives_the_uninterrupted_dataset_and_wrong_task_is_refused(tmp_path):
+    opts = dict(task="gathering", breadth=1, depth=2, pairs=1, seed=3, progress=False)
+    whole = generate_dataset(tmp_path / "whole", transitions=100, **opts)
+    assert len(whole["rounds"]) == 2
+    generate_dataset(tmp_path / "part", transitions=1, **opts)  # stops after round 0
+    (tmp_path / "part" / "shards" / ".00001.tmp").mkdir()  # an interrupted round 1
+    resumed = generate_dataset(tmp_path / "part", transitions=100, **opts)
+    a, b = load_dataset(tmp_path / "whole"), load_dataset(tmp_path / "part", task="gathering")
+    assert (a == b).all() and resumed["transitions"] == whole["transitions"] == a.batch_size[0]
+    with pytest.raises(ValueError, match="sorting"):
+        load_dataset(tmp_path / "whole", task="sorting")
+    meta = json.loads((tmp_path / "whole" / "metadata.json").read_text())
+    meta["format_version"] = 0
+    (tmp_path / "whole" / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="format version"):
+        load_dataset(tmp_path / "whole")
+    with pytest.raises(ValueError, match="other settings"):
+        generate_dataset(tmp_path / "part", transitions=100, **{**opts, "breadth": 2})
