@@ -56,7 +56,8 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     rounds = {i: rounds[i] for i in done}
     total = sum(r["transitions"] for r in rounds.values())
     env = rtg.make_env(task, seed=seed)
-    bar = tqdm(total=transitions, initial=min(total, transitions), unit="tr", dynamic_ncols=True, disable=not progress)
+    bar = tqdm(total=transitions, initial=min(total, transitions), unit="tr", dynamic_ncols=True, mininterval=2.0,
+               disable=not progress)
     r = max(done, default=-1) + 1
     while total < transitions:
         gen = torch.Generator().manual_seed(seed * 1_000_003 + r)

@@ -1,0 +1,224 @@
+"""Train DQN / Double DQN on a pushing task, with or without the RTG dataset (paper §4.3, Table 2).
+
+    python recipes/train.py --task gathering --algo ddqn --method rtg --seed 0
+
+``--method rtg``: every batch is exactly half online, half RTG data (each side prioritized), and
+half the episode resets start from RTG states; ``--method vanilla``: online data only. The RTG
+dataset is loaded from ``--dataset`` (default ``data/<task>``) or generated there first.
+Evaluation every ``--eval-interval`` interactions runs the greedy policy from a fixed seeded set
+of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<algo>/seed<k>/``:
+``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one row per evaluation), a
+checkpoint (the run resumes from it when started again with the same options) and, with
+``--wandb``, an offline W&B run. Every default below is the paper's value where it gives one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+import rtg
+from rtg.algos import METHODS, evaluate, make_dqn
+from rtg.data import MixedReplayBuffer, prioritized_buffer
+from rtg.search import generate_dataset, load_dataset
+
+GAMMA = {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}  # Table 2
+REPLAY_KEYS = ["observation", "state", "action", ("next", "observation"), ("next", "state"), ("next", "reward"),
+               ("next", "done"), ("next", "terminated"), ("next", "truncated")]
+
+
+@dataclass
+class Config:
+    task: str = "gathering"
+    algo: str = "ddqn"  # "dqn" | "ddqn"
+    method: str = "rtg"  # see rtg.algos.METHODS
+    seed: int = 0
+    interactions: int = 350_000  # Table 2 (400k for ArtManip)
+    num_envs: int = 8
+    gamma: float = -1.0  # -1: Table 2's value for the task
+    lr: float = 5e-5
+    batch_size: int = 512
+    buffer_size: int = 1_500_000
+    train_frequency: int = 4  # env interactions per gradient step
+    learning_starts: int = 1_000
+    eps_init: float = 1.0
+    eps_end: float = 0.05
+    eps_fraction: float = 0.1  # of the interactions
+    target_update_interval: int = 2_500  # gradient steps (10k interactions)
+    offline_fraction: float = 0.5
+    reset_fraction: float = 0.5
+    dataset: str = ""  # default data/<task>
+    dataset_transitions: int = 49_144  # generated when the dataset is missing
+    eval_interval: int = 25_000
+    eval_episodes: int = 100
+    eval_seed: int = 12_345
+    hidden: str = "512,512,128"
+    out: str = "results"
+    stop_after: int = 0  # >0: stop at the first checkpoint past this many interactions (rerun to resume)
+    wandb: bool = False
+
+
+def parse() -> Config:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Config):
+        kind = f.type if isinstance(f.type, type) else eval(f.type)  # noqa: S307 (field annotations only)
+        if kind is bool:
+            parser.add_argument(f"--{f.name.replace('_', '-')}", action="store_true")
+        else:
+            parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default)
+    cfg = Config(**vars(parser.parse_args()))
+    checks = [("task", cfg.task in rtg.TASKS, rtg.TASKS), ("algo", cfg.algo in ("dqn", "ddqn"), ("dqn", "ddqn")),
+              ("method", cfg.method in METHODS, METHODS)]
+    for name, ok, allowed in checks:
+        if not ok:
+            parser.error(f"--{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
+    if cfg.interactions < cfg.num_envs or cfg.eval_interval < 1 or cfg.train_frequency < 1:
+        parser.error("--interactions must be >= --num-envs, and --eval-interval, --train-frequency >= 1")
+    return cfg
+
+
+def train(cfg: Config) -> Path:
+    run = Path(cfg.out) / cfg.task / f"{cfg.method}-{cfg.algo}" / f"seed{cfg.seed}"
+    run.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    gamma = GAMMA[cfg.task] if cfg.gamma < 0 else cfg.gamma
+    env = rtg.make_env(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed)
+    eval_env = rtg.make_env(cfg.task, num_envs=cfg.eval_episodes, seed=cfg.eval_seed)
+    eval_states = eval_env.task.sample_initial_states(cfg.eval_episodes, torch.Generator().manual_seed(cfg.eval_seed))
+
+    # ---- replay: online PER, plus the RTG dataset as the offline PER side and the reset pool
+    online = prioritized_buffer(min(cfg.buffer_size, cfg.interactions), seed=cfg.seed)
+    offline_fraction = 0.0
+    offline = prioritized_buffer(1, seed=cfg.seed + 1)
+    if cfg.method == "rtg":
+        path = Path(cfg.dataset or f"data/{cfg.task}")
+        if not (path / "metadata.json").exists():
+            generate_dataset(path, cfg.task, cfg.dataset_transitions, seed=cfg.seed)
+        data = load_dataset(path, cfg.task)
+        offline = prioritized_buffer(data.batch_size[0], data=data.select(*REPLAY_KEYS), seed=cfg.seed + 1)
+        env.set_reset_pool(data["state"], cfg.reset_fraction)
+        offline_fraction = cfg.offline_fraction
+    rb = MixedReplayBuffer(online, offline, offline_fraction, batch_size=cfg.batch_size)
+
+    agent = make_dqn(env, gamma, cfg.lr, double=cfg.algo == "ddqn", num_cells=[int(h) for h in cfg.hidden.split(",")],
+                     eps_init=cfg.eps_init, eps_end=cfg.eps_end, eps_steps=int(cfg.eps_fraction * cfg.interactions),
+                     target_update_interval=cfg.target_update_interval)
+
+    # ---- resume
+    ckpt_path = run / "checkpoint.pt"
+    interactions, grad_steps, next_eval, timing = 0, 0, cfg.eval_interval, {"sim": 0.0, "sample": 0.0, "grad": 0.0}
+    td = env.reset()
+    if ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        if ckpt["config"] | {"stop_after": 0} != dataclasses.asdict(cfg) | {"stop_after": 0}:
+            raise SystemExit(f"{ckpt_path} belongs to a run with other options; use another --out")
+        agent.load_state_dict(ckpt["agent"])
+        rb.online.load_state_dict(ckpt["online"])
+        if offline_fraction:
+            rb.offline.load_state_dict(ckpt["offline"])
+        env.rng.set_state(ckpt["env_rng"])
+        for rb_side, state in zip((rb.online, rb.offline), ckpt["buffer_rng"]):
+            rb_side._rng.set_state(state)
+        torch.set_rng_state(ckpt["torch_rng"])
+        td = env.reset(ckpt["td"].clone(), set_state=True)  # (reset writes into its input)
+        td["step_count"] = ckpt["td"]["step_count"]  # the episodes continue where they were
+        interactions, grad_steps, next_eval, timing = (ckpt[k] for k in ("interactions", "grad_steps", "next_eval",
+                                                                         "timing"))
+    logger = MetricsLog(run, resume_at=interactions)
+    wandb_run = _wandb(cfg, run) if cfg.wandb else None
+
+    bar = tqdm(total=cfg.interactions, initial=interactions, unit="it", dynamic_ncols=True, mininterval=2.0)
+    losses: list[float] = []
+    owed = 0.0  # gradient steps due
+    while interactions < cfg.interactions:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            td = agent.policy(td)
+        out, td = env.step_and_maybe_reset(td)
+        timing["sim"] += time.perf_counter() - t0
+        rb.extend(out.select(*REPLAY_KEYS))
+        agent.exploration.step(cfg.num_envs)
+        interactions += cfg.num_envs
+        bar.update(cfg.num_envs)
+        if interactions < cfg.learning_starts:
+            continue
+        owed += cfg.num_envs / cfg.train_frequency
+        while owed >= 1:
+            owed -= 1
+            t0 = time.perf_counter()
+            batch = rb.sample()
+            t1 = time.perf_counter()
+            losses.append(agent.update(batch))
+            rb.update_tensordict_priority(batch)
+            timing["sample"] += t1 - t0
+            timing["grad"] += time.perf_counter() - t1
+            grad_steps += 1
+        if interactions >= next_eval or interactions >= cfg.interactions:
+            next_eval += cfg.eval_interval
+            row = {"interactions": interactions, "grad_steps": grad_steps, **evaluate(eval_env, agent.qnet, eval_states),
+                   "loss": sum(losses) / max(len(losses), 1), "epsilon": float(agent.exploration.eps),
+                   **{f"time_{k}_s": v for k, v in timing.items()}}
+            losses.clear()
+            logger.write(row)
+            if wandb_run is not None:
+                wandb_run.log(row, step=interactions)
+            bar.set_postfix(success=f"{row['success_rate']:.2f}", loss=f"{row['loss']:.2e}")
+            torch.save({"config": dataclasses.asdict(cfg), "agent": agent.state_dict(), "online": rb.online.state_dict(),
+                        "offline": rb.offline.state_dict() if offline_fraction else None,
+                        "env_rng": env.rng.get_state(), "torch_rng": torch.get_rng_state(), "td": td.clone(),
+                        "buffer_rng": [rb.online._rng.get_state(), rb.offline._rng.get_state()],
+                        "interactions": interactions, "grad_steps": grad_steps, "next_eval": next_eval,
+                        "timing": timing}, ckpt_path.with_suffix(".tmp"))
+            ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+            if cfg.stop_after and interactions >= cfg.stop_after:
+                break
+    bar.close()
+    if wandb_run is not None:
+        wandb_run.finish()
+    return run
+
+
+class MetricsLog:
+    """One row per evaluation, appended to ``metrics.csv`` and ``metrics.jsonl`` (flushed each time).
+
+    ``resume_at``: interactions of the checkpoint a run resumes from (0: a fresh run); rows written
+    after that checkpoint, before an interruption, are dropped so the resumed curve has no duplicates.
+    """
+
+    def __init__(self, run: Path, resume_at: int = 0):
+        self.csv, self.jsonl = run / "metrics.csv", run / "metrics.jsonl"
+        rows = []
+        if resume_at and self.jsonl.exists():
+            rows = [r for r in map(json.loads, self.jsonl.read_text().splitlines()) if r["interactions"] <= resume_at]
+        for f in (self.csv, self.jsonl):
+            f.unlink(missing_ok=True)
+        for r in rows:
+            self.write(r)
+
+    def write(self, row: dict) -> None:
+        new = not self.csv.exists()
+        with self.csv.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        with self.jsonl.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+
+
+def _wandb(cfg: Config, run: Path):
+    import wandb
+
+    return wandb.init(project="rtg", name=str(run), dir=str(run), mode="offline", config=dataclasses.asdict(cfg))
+
+
+if __name__ == "__main__":
+    print(f"wrote {train(parse())}")

@@ -1,0 +1,5 @@
+"""Agents for the pushing tasks: DQN / Double DQN on TorchRL modules and losses (paper Table 2)."""
+
+from rtg.algos.dqn import METHODS, DQNAgent, evaluate, make_dqn
+
+__all__ = ["METHODS", "DQNAgent", "evaluate", "make_dqn"]

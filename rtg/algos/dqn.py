@@ -1,0 +1,120 @@
+"""DQN and Double DQN (Mnih et al., 2015; van Hasselt et al., 2016) from TorchRL parts.
+
+:func:`make_dqn` assembles the Q network (MLP [512, 512, 128] of the paper's Table 2), its
+ε-greedy exploration, :class:`torchrl.objectives.DQNLoss` with a TD(0) target (double or not) and
+the hard target update, into a :class:`DQNAgent` with one :meth:`DQNAgent.update` per gradient
+step. :func:`evaluate` runs the greedy policy from fixed initial states.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.objectives import DQNLoss, HardUpdate, ValueEstimators
+
+from rtg.envs.push_env import PushEnv
+
+__all__ = ["METHODS", "DQNAgent", "evaluate", "make_dqn"]
+
+METHODS = ("rtg", "vanilla")  # with the RTG dataset (mixed replay, reset pool) or without
+
+
+@dataclass
+class DQNAgent:
+    """The pieces of a DQN agent; ``policy`` explores, ``qnet`` is greedy."""
+
+    qnet: QValueActor
+    policy: TensorDictSequential
+    exploration: EGreedyModule
+    loss: DQNLoss
+    target_update: HardUpdate
+    optimizer: torch.optim.Optimizer
+
+    def update(self, batch: TensorDict) -> float:
+        """One gradient step on ``batch``; writes ``batch["td_error"]`` as |δ| (for priorities)."""
+        out = self.loss(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        self.optimizer.step()
+        self.target_update.step()
+        batch.set("td_error", batch.get("td_error").detach().sqrt())  # DQNLoss writes δ²
+        return float(out["loss"].detach())
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "exploration": self.exploration.state_dict(), "target_update": self.target_update.counter}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.exploration.load_state_dict(state["exploration"])
+        self.target_update.counter = state["target_update"]
+
+
+def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, num_cells=(512, 512, 128),
+             eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 35_000,
+             target_update_interval: int = 2_500) -> DQNAgent:
+    """A DQN (``double=False``) or Double DQN agent for a discrete-action env.
+
+    Args:
+        env: the env (its observation size and number of actions set the network).
+        gamma: discount factor.
+        lr: Adam learning rate.
+        num_cells: hidden sizes of the MLP.
+        eps_init, eps_end, eps_steps: linear ε schedule over env interactions.
+        target_update_interval: gradient steps between hard target-network updates.
+
+    Example:
+        >>> import rtg
+        >>> env = rtg.make_env("gathering", num_envs=2, seed=0)
+        >>> agent = make_dqn(env, gamma=0.8, num_cells=(32,))
+        >>> agent.policy(env.reset())["action"].shape
+        torch.Size([2])
+    """
+    if env.action_mode != "discrete":
+        raise ValueError("DQN needs a discrete-action env (action_mode='discrete')")
+    if not 0.0 <= gamma < 1.0:
+        raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+    spec = env.action_spec_unbatched
+    mlp = MLP(in_features=env.task.observation_size, out_features=env.num_actions, num_cells=list(num_cells),
+              activation_class=torch.nn.ReLU)
+    qnet = QValueActor(mlp, in_keys=["observation"], spec=spec)
+    exploration = EGreedyModule(spec, eps_init=eps_init, eps_end=eps_end, annealing_num_steps=eps_steps)
+    loss = DQNLoss(qnet, loss_function="l2", delay_value=True, double_dqn=double)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    target = HardUpdate(loss, value_network_update_interval=target_update_interval)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
+    return DQNAgent(qnet, TensorDictSequential(qnet, exploration), exploration, loss, target, optimizer)
+
+
+@torch.no_grad()
+def evaluate(env: PushEnv, qnet, states: torch.Tensor) -> dict:
+    """Greedy episodes from ``states (env.num_envs, N, 6)``: success rate, mean length and return.
+
+    An episode ends at success (terminated) or at the env's horizon; its length counts pushes.
+    """
+    if states.shape[0] != env.num_envs:
+        raise ValueError(f"states must hold one state per env ({env.num_envs}), got {states.shape[0]}")
+    td = env.reset(TensorDict({"state": states}, [env.num_envs]), set_state=True)
+    alive = torch.ones(env.num_envs, dtype=torch.bool)
+    length = torch.zeros(env.num_envs)
+    ret = torch.zeros(env.num_envs)
+    success = torch.zeros(env.num_envs, dtype=torch.bool)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(env.horizon):
+            out = env.step(qnet(td))
+            nxt = out["next"]
+            length += alive.float()
+            ret += nxt["reward"][:, 0] * alive
+            success |= nxt["terminated"][:, 0] & alive
+            alive &= ~nxt["done"][:, 0]
+            if not alive.any():
+                break
+            td = nxt
+    return {"success_rate": float(success.float().mean()), "episode_length": float(length.mean()),
+            "return": float(ret.mean())}

@@ -1,0 +1,73 @@
+"""DQN / DDQN: the loss decreases on a fixed batch; the training recipe runs, logs, resumes."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+import rtg
+from rtg.algos import evaluate, make_dqn
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _recipe():
+    spec = importlib.util.spec_from_file_location("train_recipe", ROOT / "recipes" / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["train_recipe"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_each_loss_decreases_on_a_fixed_batch():
+    env = rtg.make_env("gathering", num_envs=64, seed=0)
+    td = env.reset()
+    td["action"] = torch.randint(env.num_actions, (64,), generator=torch.Generator().manual_seed(0))
+    batch = env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
+                                ("next", "done"), ("next", "terminated"))
+    batch["next", "reward"][:8] = 1.0  # some signal to fit
+    for double in (False, True):
+        torch.manual_seed(0)
+        agent = make_dqn(env, gamma=0.8, lr=1e-3, double=double, num_cells=(64,), target_update_interval=10_000)
+        first = agent.update(batch.clone())
+        for _ in range(50):
+            last = agent.update(batch.clone())
+        assert last < 0.5 * first, (double, first, last)
+
+
+def test_evaluate_counts_success_at_the_first_step():
+    env = rtg.make_env("gathering", num_envs=4, seed=0)
+    agent = make_dqn(env, gamma=0.8, num_cells=(16,))
+    goals = env.task.sample_goal_states(4, torch.Generator().manual_seed(0))
+    out = evaluate(env, agent.qnet, goals)  # any push from a goal state may leave the goal; lengths are counted
+    assert 0.0 <= out["success_rate"] <= 1.0 and 1.0 <= out["episode_length"] <= env.horizon
+
+
+def _run(recipe, out, method, interactions, dataset=None, stop_after=0):
+    cfg = recipe.Config(method=method, interactions=interactions, eval_interval=400, learning_starts=200,
+                        eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, out=str(out),
+                        dataset=str(dataset or ""), stop_after=stop_after)
+    return recipe.train(cfg)
+
+
+def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same_curve(tmp_path):
+    recipe = _recipe()
+    # a tiny RTG dataset for the rtg method
+    from rtg.search import generate_dataset
+    generate_dataset(tmp_path / "data", "gathering", transitions=50, breadth=1, depth=1, pairs=1, progress=False)
+    for method in rtg.algos.METHODS:
+        run = _run(recipe, tmp_path / "full", method, 800, tmp_path / "data")
+        rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+        assert [r["interactions"] for r in rows] == [400, 800]
+        assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)
+        assert (run / "metrics.csv").read_text().count("\n") == 3
+    full = [json.loads(line) for line in (tmp_path / "full/gathering/rtg-ddqn/seed0/metrics.jsonl").read_text().splitlines()]
+    _run(recipe, tmp_path / "split", "rtg", 800, tmp_path / "data", stop_after=400)  # interrupted at 400
+    run = _run(recipe, tmp_path / "split", "rtg", 800, tmp_path / "data")  # resumes from the checkpoint
+    resumed = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    drop = ("time_sim_s", "time_sample_s", "time_grad_s")
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in drop} for r in rows]
+    assert strip(resumed) == strip(full)
