@@ -7,6 +7,10 @@ candidates (median, max), constraint violation and replay gap (median over conve
 whether any predecessor overlaps or is non-finite. (The block-tridiagonal solver itself is
 benchmarked by ``bench/linalg.py``.)
 
+Peer: the first converged Gathering candidate is solved again, alone, by
+``scipy.optimize.minimize(method="SLSQP")`` on the same constraints with the same exact Jacobian,
+from the same initial guess; the table gives both times and violations.
+
 Usage:
     python bench/reverse.py [--tasks gathering sorting artmanip] [--goals 1] [--max-iterations 100]
 
@@ -22,10 +26,13 @@ import statistics
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
+from scipy.optimize import minimize
 
 import rtg
-from rtg.reverse import STATUS, ReverseSimulator, SQPOptions
+from rtg.envs import decode_discrete
+from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
 
 
 def expansion(task: str, goal_seed: int, max_iterations: int) -> dict:
@@ -51,6 +58,59 @@ def expansion(task: str, goal_seed: int, max_iterations: int) -> dict:
     }
 
 
+def slsqp_peer(task: str = "gathering", goal_seed: int = 0) -> dict:
+    """One converged candidate: our SQP alone vs SciPy's SLSQP on the same problem."""
+    env = rtg.make_env(task, num_envs=1, seed=0)
+    goal = env.task.sample_goal_states(1, torch.Generator().manual_seed(goal_seed))
+    rs = ReverseSimulator(env)
+    out = rs.reverse(goal.expand(env.num_actions, -1, -1).clone(), torch.arange(env.num_actions))
+    action = int(out["converged"].nonzero()[0])
+    state, act = goal, torch.tensor([action])
+    t0 = time.perf_counter()
+    ours = rs.reverse(state, act)
+    ours_s = time.perf_counter() - t0
+    body, angle = decode_discrete(act, env.sim.num_bodies - 1)
+    disp = env.push_stride * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    problem = PushTrajectory(env.sim, state, disp, rs.substeps, body=body)
+    v0, _ = rs._initial_guess(problem, state, body)
+    free = ~problem.pinned.flatten()
+    rows = problem.rows.flatten()
+    idx = torch.arange(1)
+
+    def unpack(x):
+        v = v0.clone().flatten()
+        v[free] = torch.from_numpy(x)
+        return v.reshape(v0.shape)
+
+    g = rs.objective_gradient(problem).flatten()[free].numpy()  # the same linear objective as ours
+
+    def fun(x):
+        return float(g @ x)
+
+    def cons(x):
+        return problem.constraints(unpack(x), idx).flatten()[rows].numpy()
+
+    def jac(x):
+        j = problem.jacobians(unpack(x), idx)
+        S, n = v0.shape[1], v0.shape[2]
+        dense = torch.zeros(S * n, S * n, dtype=torch.float64)
+        for k in range(S):
+            dense[k * n:(k + 1) * n, k * n:(k + 1) * n] = j.own[0, k]
+            if k:
+                dense[k * n:(k + 1) * n, (k - 1) * n:k * n] = j.previous[0, k - 1]
+        return dense[rows][:, free].numpy()
+
+    x0 = v0.flatten()[free].numpy()
+    t0 = time.perf_counter()
+    res = minimize(fun, x0, jac=lambda x: g, method="SLSQP",
+                   constraints=[{"type": "eq", "fun": cons, "jac": jac}], options={"maxiter": 500, "ftol": 1e-14})
+    slsqp_s = time.perf_counter() - t0
+    return {"task": task, "action": action, "ours_s": ours_s, "ours_violation": float(ours["constraint_violation"]),
+            "ours_iterations": int(ours["iterations"]), "slsqp_s": slsqp_s,
+            "slsqp_violation": float(np.abs(cons(res.x)).max()), "slsqp_iterations": int(res.nit),
+            "slsqp_message": str(res.message), "speedup": slsqp_s / ours_s}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(rtg.TASKS), choices=rtg.TASKS)
@@ -69,11 +129,17 @@ def main() -> None:
             print(f"{task:>10} {r['wall_s']:>7.2f} {r['ms_per_candidate']:>8.1f} {r['converged']:>5} "
                   f"{r['infeasible']:>6} {r['iteration_cap']:>4} {its:>7} {gap:>9} {r['overlapping_predecessors']:>7}",
                   flush=True)
+    peer = slsqp_peer()
+    print(f"single candidate (gathering, action {peer['action']}): ours {peer['ours_s']:.2f} s, violation "
+          f"{peer['ours_violation']:.1e}, {peer['ours_iterations']} its | SLSQP {peer['slsqp_s']:.2f} s, violation "
+          f"{peer['slsqp_violation']:.1e}, {peer['slsqp_iterations']} its ({peer['slsqp_message']}) | "
+          f"SLSQP / ours = {peer['speedup']:.1f}x", flush=True)
     out = Path(__file__).parent / "results" / "reverse.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"command": f"python bench/reverse.py --goals {args.goals} --max-iterations "
                                           f"{args.max_iterations}",
-                               "machine": platform.processor() or platform.machine(), "results": rows}, indent=2))
+                               "machine": platform.processor() or platform.machine(), "results": rows, "slsqp_peer": peer},
+                              indent=2))
     print(f"wrote {out}")
 
 

@@ -1,76 +1,79 @@
-"""Quickstart: a few random pushes in a six-object scene, printed as a table and drawn as a PNG strip.
+"""Quickstart: a small RTG dataset for Gathering, RTG-DDQN vs vanilla DDQN on a small budget, a plot and a GIF.
 
-    python recipes/quickstart.py [--pushes 6] [--seed 0] [--out outputs/quickstart]
+    python recipes/quickstart.py [--transitions 3000] [--interactions 20000] [--out outputs/quickstart]
 
-(This is the package's main job at its current stage; it grows into RTG generation and training.)
+1. generates a small RTG dataset by beam search backwards from goal states (``recipes/generate.py``),
+2. trains Double DQN with it (``--method rtg``) and without it (``--method vanilla``) for
+   ``--interactions`` each (``recipes/train.py``; the paper trains for 350k),
+3. plots both learning curves (``recipes/plot.py``) and renders one greedy episode of the RTG
+   agent as a GIF.
+Takes a few minutes on two CPU cores; every step resumes if interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
-import time
+import subprocess
+import sys
 from pathlib import Path
 
-import matplotlib
+import torch
+from PIL import Image
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
+import rtg
+from rtg.algos import make_dqn
+from rtg.search import generate_dataset
 
-from rtg.sim import Simulator, mixed_scene, push, random_placements  # noqa: E402
-
-COLORS = ["#444444", "#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4"]
-
-
-def draw(ax, sim: Simulator, state: torch.Tensor, title: str) -> None:
-    world = sim.world_vertices(state)
-    for k in range(sim.num_bodies):
-        pts = world[k][sim.scene.vertex_mask[k]].numpy()
-        ax.fill(pts[:, 0], pts[:, 1], color=COLORS[k % len(COLORS)], alpha=0.9 if k else 0.6)
-        if k:
-            ax.text(*state[k, :2].tolist(), str(k), ha="center", va="center", color="white", fontsize=8)
-    ax.set_xlim(-5, 5)
-    ax.set_ylim(-5, 5)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
-    ax.set_title(title, fontsize=8)
+sys.path.insert(0, str(Path(__file__).parent))
+from train import Config, train  # noqa: E402  (the training recipe beside this file)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--pushes", type=int, default=6)
+    parser.add_argument("--transitions", type=int, default=3000)
+    parser.add_argument("--interactions", type=int, default=20_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("outputs/quickstart"))
     args = parser.parse_args()
-    if args.pushes < 1:
-        parser.error(f"--pushes must be >= 1, got {args.pushes}")
+    if args.transitions < 1 or args.interactions < 1000:
+        parser.error("--transitions must be >= 1 and --interactions >= 1000")
 
-    sim = Simulator(mixed_scene())
-    gen = torch.Generator().manual_seed(args.seed)
-    state = random_placements(sim, 1, gen, half_width=2.8)[0]
-    frames = [(state, "start")]
-    print(f"{'push':>4} {'object':>6} {'angle':>6} {'moved':>6} {'newton its':>10} {'ms':>7}")
-    for k in range(args.pushes):
-        body = int(torch.randint(1, sim.num_bodies, (1,), generator=gen))
-        angle = 2 * math.pi * int(torch.randint(0, 8, (1,), generator=gen)) / 8
-        t0 = time.perf_counter()
-        out = push(sim, state, torch.tensor(body), torch.tensor(angle))
-        ms = 1e3 * (time.perf_counter() - t0)
-        moved = float((out.state[body, :2] - state[body, :2]).norm())
-        print(f"{k + 1:>4} {body:>6} {math.degrees(angle):>5.0f}° {moved:>6.2f} {int(out.newton_iterations):>10} {ms:>7.1f}")
-        state = out.state
-        frames.append((state, f"push {k + 1}: object {body}, {math.degrees(angle):.0f}°"))
+    data = args.out / "data"
+    meta = generate_dataset(data, "gathering", args.transitions, breadth=2, depth=8, pairs=4, seed=args.seed)
+    print(f"RTG dataset: {meta['transitions']} transitions in {meta['wall_s']:.0f} s, "
+          f"{meta['reward_fraction']:.1%} end in the goal")
 
-    fig, axes = plt.subplots(1, len(frames), figsize=(2.2 * len(frames), 2.4))
-    for ax, (s, title) in zip(axes, frames):
-        draw(ax, sim, s, title)
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "pushes.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    print(f"wrote {path}")
+    runs = args.out / "runs"
+    for method in ("rtg", "vanilla"):
+        cfg = Config(task="gathering", algo="ddqn", method=method, seed=args.seed, interactions=args.interactions,
+                     eval_interval=args.interactions // 4, eval_episodes=50, learning_starts=1000,
+                     dataset=str(data), out=str(runs))
+        run = train(cfg)
+        print(f"{method}-ddqn: {(run / 'metrics.csv').read_text().splitlines()[-1]}")
+    subprocess.run([sys.executable, str(Path(__file__).parent / "plot.py"), "--runs", str(runs / "gathering")],
+                   check=True)
+
+    # one greedy episode of the RTG agent, rendered
+    env = rtg.make_env("gathering", num_envs=1, seed=args.seed)
+    agent = make_dqn(env, gamma=0.8, double=True)
+    ckpt = torch.load(runs / "gathering" / "rtg-ddqn" / f"seed{args.seed}" / "checkpoint.pt", weights_only=False)
+    agent.load_state_dict(ckpt["agent"])
+    start = env.task.sample_initial_states(1, torch.Generator().manual_seed(args.seed + 7))
+    td = env.reset(TensorDict({"state": start}, [1]), set_state=True)
+    frames = [env.render(size=256)]
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(env.horizon):
+            td = env.step(agent.qnet(td))["next"]
+            frames.append(env.render(size=256))
+            if td["done"].any():
+                break
+    gif = args.out / "rtg_policy.gif"
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(gif, save_all=True, append_images=images[1:], duration=400, loop=0)
+    print(f"wrote {runs / 'gathering' / 'success_rate.png'} and {gif} "
+          f"({'success' if bool(td['terminated'].any()) else 'no success'} in {len(frames) - 1} pushes)")
 
 
 if __name__ == "__main__":

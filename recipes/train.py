@@ -3,7 +3,9 @@
     python recipes/train.py --task gathering --algo ddqn --method rtg --seed 0
 
 ``--method rtg``: every batch is exactly half online, half RTG data (each side prioritized), and
-half the episode resets start from RTG states; ``--method vanilla``: online data only. The RTG
+half the episode resets start from RTG states; ``vanilla``: online data only; ``iher``: online
+data learning from the implicit-HER reward (success still measured with the true reward);
+``random``: like ``rtg`` with as many random-policy transitions in place of the RTG data. The RTG
 dataset is loaded from ``--dataset`` (default ``data/<task>``) or generated there first.
 Evaluation every ``--eval-interval`` interactions runs the greedy policy from a fixed seeded set
 of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<algo>/seed<k>/``:
@@ -26,7 +28,7 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import METHODS, evaluate, make_dqn
+from rtg.algos import METHODS, evaluate, iher_rewards, make_dqn, random_transitions
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.search import generate_dataset, load_dataset
 
@@ -98,11 +100,13 @@ def train(cfg: Config) -> Path:
     online = prioritized_buffer(min(cfg.buffer_size, cfg.interactions), seed=cfg.seed)
     offline_fraction = 0.0
     offline = prioritized_buffer(1, seed=cfg.seed + 1)
-    if cfg.method == "rtg":
+    if cfg.method in ("rtg", "random"):
         path = Path(cfg.dataset or f"data/{cfg.task}")
         if not (path / "metadata.json").exists():
             generate_dataset(path, cfg.task, cfg.dataset_transitions, seed=cfg.seed)
         data = load_dataset(path, cfg.task)
+        if cfg.method == "random":  # the same amount of random-exploration data
+            data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed)
         offline = prioritized_buffer(data.batch_size[0], data=data.select(*REPLAY_KEYS), seed=cfg.seed + 1)
         env.set_reset_pool(data["state"], cfg.reset_fraction)
         offline_fraction = cfg.offline_fraction
@@ -144,7 +148,8 @@ def train(cfg: Config) -> Path:
             td = agent.policy(td)
         out, td = env.step_and_maybe_reset(td)
         timing["sim"] += time.perf_counter() - t0
-        rb.extend(out.select(*REPLAY_KEYS))
+        stored = out.select(*REPLAY_KEYS)
+        rb.extend(iher_rewards(env, stored) if cfg.method == "iher" else stored)
         agent.exploration.step(cfg.num_envs)
         interactions += cfg.num_envs
         bar.update(cfg.num_envs)

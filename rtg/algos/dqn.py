@@ -21,7 +21,9 @@ from rtg.envs.push_env import PushEnv
 
 __all__ = ["METHODS", "DQNAgent", "evaluate", "make_dqn"]
 
-METHODS = ("rtg", "vanilla")  # with the RTG dataset (mixed replay, reset pool) or without
+# rtg: the RTG dataset in the mixed replay and the reset pool; vanilla: online data only; iher: online
+# data with the implicit-HER reward; random: like rtg with random-policy transitions instead
+METHODS = ("rtg", "vanilla", "iher", "random")
 
 
 @dataclass
@@ -88,7 +90,7 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
     loss = DQNLoss(qnet, loss_function="l2", delay_value=True, double_dqn=double)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     target = HardUpdate(loss, value_network_update_interval=target_update_interval)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=lr, fused=True)
     return DQNAgent(qnet, TensorDictSequential(qnet, exploration), exploration, loss, target, optimizer)
 
 

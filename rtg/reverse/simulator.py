@@ -86,10 +86,7 @@ class ReverseSimulator:
             problem = PushTrajectory(self.sim, flat, disp, self.substeps, start=action[:, :2],
                                      backend=self.backend)
         v0, plausible = self._initial_guess(problem, flat, body)
-        gradient = torch.zeros_like(v0)
-        objects = slice(3, 3 * n)
-        gradient[:, 0, objects] = self.objective_weight * torch.cat(
-            [problem.direction, torch.zeros_like(problem.direction[:, :1])], -1).repeat(1, n - 1)
+        gradient = self.objective_gradient(problem)
         staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, gradient,
                                problem.pinned, problem.rows)
         result = solve_sqp(staged, v0, self.options, active=plausible)
@@ -112,6 +109,15 @@ class ReverseSimulator:
             out["violation_history"] = hist
         return TensorDict(out, batch_size=[flat.shape[0]]).reshape(*lead) if lead else TensorDict(
             {k: v[0] for k, v in out.items()}, batch_size=[])
+
+    def objective_gradient(self, problem: PushTrajectory) -> torch.Tensor:
+        """``g`` of the linear objective ``gᵀv`` (paper Eq. 6): the objects' start poses, weighted along
+        the push direction, so the merit prefers bodies that came from further back along the push."""
+        B, n = problem.direction.shape[0], problem.bodies
+        gradient = torch.zeros(B, problem.h + 1, problem.nv, dtype=problem.end.dtype)
+        gradient[:, 0, 3:3 * n] = self.objective_weight * torch.cat(
+            [problem.direction, torch.zeros_like(problem.direction[:, :1])], -1).repeat(1, n - 1)
+        return gradient
 
     def _replay(self, prev, action, discrete):
         """The env's own push from ``prev``: decoded exactly as ``PushEnv._step`` decodes it."""

@@ -1,0 +1,76 @@
+"""Learning curves (mean ± std over seeds) and a summary table from training logs.
+
+    python recipes/plot.py --runs results/gathering [--metric success_rate]
+
+Reads every ``<runs>/<method>-<algo>/seed*/metrics.jsonl`` written by ``recipes/train.py``; writes
+``<runs>/<metric>.png`` (one curve per method, the band is ± one std over seeds) and
+``<runs>/summary.csv`` (one row per run: method, seed, interactions, final success rate, episode
+length and return).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+METRICS = ("success_rate", "episode_length", "return")
+
+
+def read_runs(root: Path) -> dict[str, dict[int, list[dict]]]:
+    """``{method: {seed: rows}}`` for every run under ``root``."""
+    runs: dict[str, dict[int, list[dict]]] = {}
+    for log in sorted(root.glob("*/seed*/metrics.jsonl")):
+        rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        if rows:
+            method, seed = log.parent.parent.name, int(log.parent.name.removeprefix("seed"))
+            runs.setdefault(method, {})[seed] = rows
+    return runs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs", type=Path, default=Path("results/gathering"))
+    parser.add_argument("--metric", choices=METRICS, default="success_rate")
+    args = parser.parse_args()
+    runs = read_runs(args.runs)
+    if not runs:
+        parser.error(f"no metrics.jsonl under {args.runs}/<method>-<algo>/seed*/")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for method, seeds in sorted(runs.items()):
+        steps = sorted(set.intersection(*(set(r["interactions"] for r in rows) for rows in seeds.values())))
+        values = np.array([[next(r[args.metric] for r in rows if r["interactions"] == s) for s in steps]
+                           for rows in seeds.values()])
+        mean, std = values.mean(0), values.std(0)
+        ax.plot(steps, mean, label=f"{method} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+    ax.set_xlabel("environment interactions")
+    ax.set_ylabel(args.metric.replace("_", " "))
+    ax.set_title(args.runs.name)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    out = args.runs / f"{args.metric}.png"
+    fig.savefig(out, dpi=120)
+
+    with (args.runs / "summary.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "seed", "interactions", *METRICS])
+        for method, seeds in sorted(runs.items()):
+            for seed, rows in sorted(seeds.items()):
+                last = rows[-1]
+                w.writerow([method, seed, last["interactions"], *(last[m] for m in METRICS)])
+    print(f"wrote {out} and {args.runs / 'summary.csv'}")
+
+
+if __name__ == "__main__":
+    main()
