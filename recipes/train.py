@@ -1,4 +1,4 @@
-"""Train DQN / Double DQN on a pushing task, with or without the RTG dataset (paper §4.3, Table 2).
+"""Train DQN / Double DQN (or TD3) on a pushing task, with or without the RTG dataset (paper §4.3, Table 2).
 
     python recipes/train.py --task gathering --algo ddqn --method rtg --seed 0
 
@@ -7,6 +7,8 @@ half the episode resets start from RTG states; ``vanilla``: online data only; ``
 data learning from the implicit-HER reward (success still measured with the true reward);
 ``random``: like ``rtg`` with as many random-policy transitions in place of the RTG data. The RTG
 dataset is loaded from ``--dataset`` (default ``data/<task>``) or generated there first.
+``--algo td3`` trains on the continuous push (x, y, Δx, Δy) with ``vanilla``, ``iher`` or
+``random`` (RTG for continuous pushes needs continuous reverse steps, which do not converge yet).
 Evaluation every ``--eval-interval`` interactions runs the greedy policy from a fixed seeded set
 of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<algo>/seed<k>/``:
 ``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one row per evaluation), a
@@ -28,11 +30,12 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import METHODS, evaluate, iher_rewards, make_dqn, random_transitions
+from rtg.algos import METHODS, evaluate, iher_rewards, make_dqn, make_td3, random_transitions
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.search import generate_dataset, load_dataset
 
 GAMMA = {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}  # Table 2
+ALGOS = ("dqn", "ddqn", "td3")
 REPLAY_KEYS = ["observation", "state", "action", ("next", "observation"), ("next", "state"), ("next", "reward"),
                ("next", "done"), ("next", "terminated"), ("next", "truncated")]
 
@@ -40,7 +43,7 @@ REPLAY_KEYS = ["observation", "state", "action", ("next", "observation"), ("next
 @dataclass
 class Config:
     task: str = "gathering"
-    algo: str = "ddqn"  # "dqn" | "ddqn"
+    algo: str = "ddqn"  # "dqn" | "ddqn" | "td3"
     method: str = "rtg"  # see rtg.algos.METHODS
     seed: int = 0
     interactions: int = 350_000  # Table 2 (400k for ArtManip)
@@ -75,13 +78,16 @@ def parse() -> Config:
         if kind is bool:
             parser.add_argument(f"--{f.name.replace('_', '-')}", action="store_true")
         else:
-            parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default)
+            parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default, help="(default: %(default)s)")
     cfg = Config(**vars(parser.parse_args()))
-    checks = [("task", cfg.task in rtg.TASKS, rtg.TASKS), ("algo", cfg.algo in ("dqn", "ddqn"), ("dqn", "ddqn")),
+    checks = [("task", cfg.task in rtg.TASKS, rtg.TASKS), ("algo", cfg.algo in ALGOS, ALGOS),
               ("method", cfg.method in METHODS, METHODS)]
     for name, ok, allowed in checks:
         if not ok:
             parser.error(f"--{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
+    if cfg.algo == "td3" and cfg.method == "rtg":
+        parser.error("--algo td3 needs continuous reverse steps for --method rtg, which do not converge yet; "
+                     "use --method vanilla, iher or random")
     if cfg.interactions < cfg.num_envs or cfg.eval_interval < 1 or cfg.train_frequency < 1:
         parser.error("--interactions must be >= --num-envs, and --eval-interval, --train-frequency >= 1")
     return cfg
@@ -92,8 +98,9 @@ def train(cfg: Config) -> Path:
     run.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     gamma = GAMMA[cfg.task] if cfg.gamma < 0 else cfg.gamma
-    env = rtg.make_env(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed)
-    eval_env = rtg.make_env(cfg.task, num_envs=cfg.eval_episodes, seed=cfg.eval_seed)
+    mode = "continuous" if cfg.algo == "td3" else "discrete"
+    env = rtg.make_env(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed, action_mode=mode)
+    eval_env = rtg.make_env(cfg.task, num_envs=cfg.eval_episodes, seed=cfg.eval_seed, action_mode=mode)
     eval_states = eval_env.task.sample_initial_states(cfg.eval_episodes, torch.Generator().manual_seed(cfg.eval_seed))
 
     # ---- replay: online PER, plus the RTG dataset as the offline PER side and the reset pool
@@ -106,15 +113,19 @@ def train(cfg: Config) -> Path:
             generate_dataset(path, cfg.task, cfg.dataset_transitions, seed=cfg.seed)
         data = load_dataset(path, cfg.task)
         if cfg.method == "random":  # the same amount of random-exploration data
-            data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed)
+            data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed, action_mode=mode)
         offline = prioritized_buffer(data.batch_size[0], data=data.select(*REPLAY_KEYS), seed=cfg.seed + 1)
         env.set_reset_pool(data["state"], cfg.reset_fraction)
         offline_fraction = cfg.offline_fraction
     rb = MixedReplayBuffer(online, offline, offline_fraction, batch_size=cfg.batch_size)
 
-    agent = make_dqn(env, gamma, cfg.lr, double=cfg.algo == "ddqn", num_cells=[int(h) for h in cfg.hidden.split(",")],
-                     eps_init=cfg.eps_init, eps_end=cfg.eps_end, eps_steps=int(cfg.eps_fraction * cfg.interactions),
-                     target_update_interval=cfg.target_update_interval)
+    hidden = [int(h) for h in cfg.hidden.split(",")]
+    if cfg.algo == "td3":
+        agent = make_td3(env, gamma, cfg.lr, num_cells=hidden)
+    else:
+        agent = make_dqn(env, gamma, cfg.lr, double=cfg.algo == "ddqn", num_cells=hidden, eps_init=cfg.eps_init,
+                         eps_end=cfg.eps_end, eps_steps=int(cfg.eps_fraction * cfg.interactions),
+                         target_update_interval=cfg.target_update_interval)
 
     # ---- resume
     ckpt_path = run / "checkpoint.pt"
@@ -168,8 +179,8 @@ def train(cfg: Config) -> Path:
             grad_steps += 1
         if interactions >= next_eval or interactions >= cfg.interactions:
             next_eval += cfg.eval_interval
-            row = {"interactions": interactions, "grad_steps": grad_steps, **evaluate(eval_env, agent.qnet, eval_states),
-                   "loss": sum(losses) / max(len(losses), 1), "epsilon": float(agent.exploration.eps),
+            row = {"interactions": interactions, "grad_steps": grad_steps, **evaluate(eval_env, agent.greedy, eval_states),
+                   "loss": sum(losses) / max(len(losses), 1),
                    **{f"time_{k}_s": v for k, v in timing.items()}}
             losses.clear()
             logger.write(row)

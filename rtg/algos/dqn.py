@@ -37,6 +37,10 @@ class DQNAgent:
     target_update: HardUpdate
     optimizer: torch.optim.Optimizer
 
+    @property
+    def greedy(self) -> QValueActor:
+        return self.qnet
+
     def update(self, batch: TensorDict) -> float:
         """One gradient step on ``batch``; writes ``batch["td_error"]`` as |δ| (for priorities)."""
         out = self.loss(batch)
@@ -95,8 +99,9 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
 
 
 @torch.no_grad()
-def evaluate(env: PushEnv, qnet, states: torch.Tensor) -> dict:
-    """Greedy episodes from ``states (env.num_envs, N, 6)``: success rate, mean length and return.
+def evaluate(env: PushEnv, policy, states: torch.Tensor) -> dict:
+    """Episodes of ``policy`` (a greedy Q actor or a deterministic actor, run in deterministic
+    exploration mode) from ``states (env.num_envs, N, 6)``: success rate, mean length and return.
 
     An episode ends at success (terminated) or at the env's horizon; its length counts pushes.
     """
@@ -109,7 +114,7 @@ def evaluate(env: PushEnv, qnet, states: torch.Tensor) -> dict:
     success = torch.zeros(env.num_envs, dtype=torch.bool)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(env.horizon):
-            out = env.step(qnet(td))
+            out = env.step(policy(td))
             nxt = out["next"]
             length += alive.float()
             ret += nxt["reward"][:, 0] * alive

@@ -46,8 +46,8 @@ def test_evaluate_counts_success_at_the_first_step():
     assert 0.0 <= out["success_rate"] <= 1.0 and 1.0 <= out["episode_length"] <= env.horizon
 
 
-def _run(recipe, out, method, interactions, dataset=None, stop_after=0):
-    cfg = recipe.Config(method=method, interactions=interactions, eval_interval=400, learning_starts=200,
+def _run(recipe, out, method, interactions, dataset=None, stop_after=0, algo="ddqn"):
+    cfg = recipe.Config(method=method, algo=algo, interactions=interactions, eval_interval=400, learning_starts=200,
                         eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, out=str(out),
                         dataset=str(dataset or ""), stop_after=stop_after)
     return recipe.train(cfg)
@@ -58,8 +58,9 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     # a tiny RTG dataset for the rtg method
     from rtg.search import generate_dataset
     generate_dataset(tmp_path / "data", "gathering", transitions=50, breadth=1, depth=1, pairs=1, progress=False)
-    for method in rtg.algos.METHODS:
-        run = _run(recipe, tmp_path / "full", method, 800, tmp_path / "data")
+    runs = [("ddqn", m) for m in rtg.algos.METHODS] + [("dqn", "vanilla"), ("td3", "vanilla"), ("td3", "random")]
+    for algo, method in runs:
+        run = _run(recipe, tmp_path / "full", method, 800, tmp_path / "data", algo=algo)
         rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
         assert [r["interactions"] for r in rows] == [400, 800]
         assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)

@@ -1,0 +1,99 @@
+"""TD3 (Fujimoto et al., 2018) for the continuous push (x, y, Δx, Δy), from TorchRL parts (paper §5.3).
+
+The same agent interface as :class:`rtg.algos.DQNAgent` (``policy``, ``exploration``, ``greedy``,
+``update``, ``state_dict``), so ``recipes/train.py`` runs either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule, ValueOperator
+from torchrl.objectives import SoftUpdate, TD3Loss
+
+from rtg.envs.push_env import PushEnv
+
+__all__ = ["TD3Agent", "make_td3"]
+
+
+@dataclass
+class TD3Agent:
+    """Actor, twin critics, their targets and optimisers; the actor is updated every ``actor_delay`` steps."""
+
+    actor: TensorDictSequential
+    policy: TensorDictSequential
+    exploration: AdditiveGaussianModule
+    loss: TD3Loss
+    target_update: SoftUpdate
+    actor_optimizer: torch.optim.Optimizer
+    critic_optimizer: torch.optim.Optimizer
+    actor_delay: int = 2
+    steps: int = 0
+
+    @property
+    def greedy(self) -> TensorDictSequential:
+        return self.actor
+
+    def update(self, batch: TensorDict) -> float:
+        """One critic step (and every ``actor_delay``-th an actor step and target update); writes
+        ``batch["td_error"]`` (|δ|, the larger of the two critics) for priorities."""
+        critic_loss, meta = self.loss.value_loss(batch)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        batch.set("td_error", meta["td_error"].detach().max(0)[0].sqrt())  # TD3Loss gives δ² per critic
+        self.steps += 1
+        if self.steps % self.actor_delay == 0:
+            actor_loss, _ = self.loss.actor_loss(batch)
+            self.actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_optimizer.step()
+            self.target_update.step()
+        return float(critic_loss.detach())
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "actor_optimizer": self.actor_optimizer.state_dict(),
+                "critic_optimizer": self.critic_optimizer.state_dict(), "exploration": self.exploration.state_dict(),
+                "steps": self.steps}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
+        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
+        self.exploration.load_state_dict(state["exploration"])
+        self.steps = state["steps"]
+
+
+def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256), exploration_sigma: float = 0.1,
+             policy_noise: float = 0.2, noise_clip: float = 0.5, tau: float = 0.005) -> TD3Agent:
+    """A TD3 agent for a continuous-action env; exploration adds Gaussian noise and stays in the action box.
+
+    Example:
+        >>> import rtg
+        >>> env = rtg.make_env("gathering", num_envs=2, seed=0, action_mode="continuous")
+        >>> agent = make_td3(env, gamma=0.8, num_cells=(32,))
+        >>> agent.policy(env.reset())["action"].shape
+        torch.Size([2, 4])
+    """
+    if env.action_mode != "continuous":
+        raise ValueError("TD3 needs a continuous-action env (action_mode='continuous')")
+    spec = env.action_spec_unbatched
+    obs, act = env.task.observation_size, spec.shape[-1]
+    actor = TensorDictSequential(
+        TensorDictModule(MLP(in_features=obs, out_features=act, num_cells=list(num_cells)), ["observation"], ["param"]),
+        TanhModule(in_keys=["param"], out_keys=["action"], spec=spec))
+    qvalue = ValueOperator(MLP(in_features=obs + act, out_features=1, num_cells=list(num_cells)),
+                           in_keys=["observation", "action"])
+    loss = TD3Loss(actor, qvalue, action_spec=spec, num_qvalue_nets=2, policy_noise=policy_noise,
+                   noise_clip=noise_clip, loss_function="l2", delay_actor=True, delay_qvalue=True)
+    loss.make_value_estimator(gamma=gamma)
+    scale = float((spec.space.high - spec.space.low).mean() / 2)
+    exploration = AdditiveGaussianModule(spec=spec, sigma_init=exploration_sigma * scale,
+                                         sigma_end=exploration_sigma * scale)
+    actor_opt = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr)
+    critic_opt = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr)
+    return TD3Agent(actor, TensorDictSequential(actor, exploration), exploration, loss, SoftUpdate(loss, tau=tau),
+                    actor_opt, critic_opt)
