@@ -20,13 +20,19 @@ import numpy as np
 METRICS = ("success_rate", "episode_length", "return")
 
 
+def label(run_dir: str) -> str:
+    """``rtg-ddqn`` for ``rtg-ddqn``, plain ``ddqn`` for ``vanilla-ddqn`` (the paper's names)."""
+    method, _, algo = run_dir.partition("-")
+    return algo if method == "vanilla" else run_dir
+
+
 def read_runs(root: Path) -> dict[str, dict[int, list[dict]]]:
-    """``{method: {seed: rows}}`` for every run under ``root``."""
+    """``{method label: {seed: rows}}`` for every run under ``root``."""
     runs: dict[str, dict[int, list[dict]]] = {}
     for log in sorted(root.glob("*/seed*/metrics.jsonl")):
         rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         if rows:
-            method, seed = log.parent.parent.name, int(log.parent.name.removeprefix("seed"))
+            method, seed = label(log.parent.parent.name), int(log.parent.name.removeprefix("seed"))
             runs.setdefault(method, {})[seed] = rows
     return runs
 

@@ -100,7 +100,7 @@ def beam_search(
         gap_tolerance: a candidate is a node (expanded further) only if it converged and its
             replay lands within this mean object-centre distance of its successor.
         reverse: the reverse simulator (default ``ReverseSimulator(env)``).
-        max_candidates: candidates per reverse call (memory bound; results do not depend on it).
+        max_candidates: candidates per reverse call (bounds memory; results agree to round-off).
         return_stats: also return a :class:`SearchStats`.
         progress: optional callable ``progress(transitions_added)`` called after each reverse call.
 
