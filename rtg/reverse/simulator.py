@@ -34,6 +34,8 @@ class ReverseSimulator:
         backend: how the constraints are evaluated: ``"auto"``, ``"torch"`` (the differentiable
             reference) or ``"compiled"`` (the forward push's numba kernels; see
             :mod:`rtg.reverse.trajectory`).
+        settle: refine the straight-push initial guess by simulating the push forward with only the
+            pushed bodies (see ``_settled``; measured 55 → 66 of 384 Gathering candidates converged).
 
     Example:
         >>> import torch, rtg
