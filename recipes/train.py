@@ -106,7 +106,7 @@ def train(cfg: Config) -> Path:
     # ---- replay: online PER, plus the RTG dataset as the offline PER side and the reset pool
     online = prioritized_buffer(min(cfg.buffer_size, cfg.interactions), seed=cfg.seed)
     offline_fraction = 0.0
-    offline = prioritized_buffer(1, seed=cfg.seed + 1)
+    offline = prioritized_buffer(1, seed=cfg.seed + 1)  # never sampled at offline fraction 0
     if cfg.method in ("rtg", "random"):
         path = Path(cfg.dataset or f"data/{cfg.task}")
         if not (path / "metadata.json").exists():

@@ -16,8 +16,9 @@ Quasi-static only (the mode the paper generates with): Λ_k then couples p_k and
 
 Two backends evaluate the sub-step rows: ``"torch"`` (the reference: the simulator's own residual,
 cross Jacobians by reverse-mode autodiff) and ``"compiled"`` (:mod:`rtg.reverse.compiled`: the
-compiled forward push's kernels, ~10× faster); ``"auto"`` picks ``"compiled"`` where the compiled
-forward push applies, so the constraints are then exactly the equations forward replay solves.
+compiled forward push's kernels; measured 3–4× faster per evaluation of 48 candidates); ``"auto"``
+picks ``"compiled"`` where the compiled forward push applies, so the constraints are then exactly
+the equations forward replay solves.
 """
 
 from __future__ import annotations
