@@ -30,12 +30,13 @@ def main() -> None:
     parser.add_argument("--depth", type=int, default=16, help="d_max: reverse steps at most")
     parser.add_argument("--min-improvement", type=float, default=0.0, help="δr: a pair stops below this gain")
     parser.add_argument("--gap-tolerance", type=float, default=0.02)
+    parser.add_argument("--patience", type=int, default=1, help="stale depths in a row before a pair stops (1: Algorithm 1)")
     parser.add_argument("--pairs", type=int, default=8, help="pairs searched together in one round")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     try:
         meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,
-                                args.gap_tolerance, args.pairs, args.seed)
+                                args.gap_tolerance, args.pairs, args.seed, patience=args.patience)
     except ValueError as err:
         parser.error(str(err))
     text = summary_table(meta)

@@ -5,9 +5,15 @@ all pairs, times all actions, go to the reverse simulator in one batched call; e
 transition is kept (Algorithm 1, line 12) — it is the *forward-replayed* one, so it is a true
 transition of the environment even when the optimiser missed; the candidates that are genuine
 predecessors (converged, and replay within ``gap_tolerance`` of the node) are ranked by
-``r(s) = ‖s − s0*‖_M`` (object centres only) and the best ``breadth`` of each pair become its next
-active nodes. A pair stops at ``depth`` or when its best rank improves by less than
-``min_improvement`` (line 16), so the best rank it keeps never gets worse.
+``r(s) = ‖s − s0*‖_M`` (object centres only) and the best ``breadth`` *distinct* ones of each pair
+become its next active nodes (two candidates within ``gap_tolerance`` of each other, typically the
+same pushes in another order, count once). A pair stops at ``depth`` or when its best rank improves by less than
+``min_improvement`` (line 16), so the best rank it keeps never gets worse. As in Algorithm 1 the best
+rank starts at infinity, so every pair expands its goal at least once, even when no single push
+brings its state closer to the target. ``patience`` > 1 lets a pair go on through that many
+depths without enough improvement (it keeps expanding its current top nodes, and its best rank
+stays the best seen) before it stops: an object packed in the goal cluster often only comes out
+after another one has made way, a step that brings no object closer. ``patience=1`` is Algorithm 1.
 """
 
 from __future__ import annotations
@@ -62,9 +68,9 @@ class SearchStats:
     wall_s: float = 0.0
     reverse_s: float = 0.0  # inside ReverseSimulator.reverse
     initial_rank: list[float] = field(default_factory=list)  # per pair: r(s_T)
-    best_rank: list[float] = field(default_factory=list)  # per pair: best rank of a kept node
-    best_rank_by_depth: list[list[float]] = field(default_factory=list)  # per depth, per pair, after selection
-    depth_reached: list[int] = field(default_factory=list)  # per pair
+    best_rank: list[float] = field(default_factory=list)  # per pair: best rank of a kept node (r(s_T) if none)
+    best_rank_by_depth: list[list[float]] = field(default_factory=list)  # per depth, per pair, after selection (inf: none yet)
+    depth_reached: list[int] = field(default_factory=list)  # per pair: depth of its best node
     transitions_per_depth: list[int] = field(default_factory=list)
     iterations: list[int] = field(default_factory=list)  # SQP iterations of every candidate
     gaps: list[float] = field(default_factory=list)  # replay gap of every converged candidate
@@ -75,6 +81,20 @@ class SearchStats:
         return 1 - best / initial.clamp_min(1e-12)
 
 
+def _distinct(states: torch.Tensor, order: torch.Tensor, count: int, tolerance: float) -> torch.Tensor:
+    """The first ``count`` rows of ``order`` whose states differ from every row taken before by more
+    than ``tolerance`` (mean object-centre distance, the replay-gap metric): pushes applied in another
+    order reach the same state, and a beam of copies would search no wider than one node."""
+    centres = states[order][:, 1:, :2]
+    taken: list[int] = []
+    for i in range(order.shape[0]):
+        if len(taken) == count:
+            break
+        if not taken or (centres[taken] - centres[i]).norm(dim=-1).mean(-1).min() > tolerance:
+            taken.append(i)
+    return order[taken]
+
+
 def beam_search(
     env: PushEnv,
     goal_states: torch.Tensor,
@@ -82,6 +102,7 @@ def beam_search(
     breadth: int = 4,
     depth: int = 16,
     min_improvement: float = 0.0,
+    patience: int = 1,
     gap_tolerance: float = 0.02,
     reverse: ReverseSimulator | None = None,
     max_candidates: int = 384,
@@ -94,9 +115,11 @@ def beam_search(
         env: the discrete-action :class:`~rtg.envs.PushEnv` whose pushes are reversed.
         goal_states: ``(P, N, 6)`` states with reward 1 (s_T).
         target_states: ``(P, N, 6)`` initial states to search towards (s0*).
-        breadth: B, nodes kept per pair and depth (>= 1).
+        breadth: B, distinct nodes kept per pair and depth (>= 1).
         depth: d_max, reverse steps at most (>= 1).
-        min_improvement: δr; a pair stops when its best rank improves by less (>= 0).
+        min_improvement: δr; a depth whose best node improves the pair's best rank by less
+            counts as stale (>= 0).
+        patience: a pair stops after this many stale depths in a row (>= 1; 1 is Algorithm 1).
         gap_tolerance: a candidate is a node (expanded further) only if it converged and its
             replay lands within this mean object-centre distance of its successor.
         reverse: the reverse simulator (default ``ReverseSimulator(env)``).
@@ -123,7 +146,8 @@ def beam_search(
     """
     if env.action_mode != "discrete":
         raise ValueError("beam_search expands every discrete action; make the env with action_mode='discrete'")
-    for name, value, low in (("breadth", breadth, 1), ("depth", depth, 1), ("max_candidates", max_candidates, 1)):
+    for name, value, low in (("breadth", breadth, 1), ("depth", depth, 1), ("patience", patience, 1),
+                              ("max_candidates", max_candidates, 1)):
         if not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     if min_improvement < 0 or gap_tolerance <= 0:
@@ -143,9 +167,10 @@ def beam_search(
     actions = env.num_actions
     nodes, node_pair = goal_states.clone(), torch.arange(pairs)
     node_transition = torch.full((pairs,), -1)  # index in the output of the transition leading to each node
-    best = rank(goal_states, target_states)
-    stats.initial_rank = best.tolist()
+    stats.initial_rank = rank(goal_states, target_states).tolist()
+    best = torch.full((pairs,), torch.inf, dtype=torch.float64)  # Algorithm 1, line 6
     reached = torch.zeros(pairs, dtype=torch.long)
+    stale = torch.zeros(pairs, dtype=torch.long)
     out: list[TensorDict] = []
     stored = 0
     for d in range(1, depth + 1):
@@ -188,14 +213,19 @@ def beam_search(
         keep_nodes = []
         for p in pair[good].unique().tolist():
             mine = (good & (pair == p)).nonzero().squeeze(-1)
-            order = mine[node_rank[mine].argsort()][:breadth]
-            if node_rank[order[0]] > best[p] - min_improvement:
+            order = _distinct(prev, mine[node_rank[mine].argsort()], breadth, gap_tolerance)
+            top = node_rank[order[0]]
+            stale[p] = stale[p] + 1 if top > best[p] - min_improvement else 0
+            if stale[p] >= patience:
                 continue  # line 16: the best rank did not improve enough; this pair stops
-            best[p], reached[p] = node_rank[order[0]], d
+            if top < best[p]:
+                best[p], reached[p] = top, d
             keep_nodes.append(order)
         stats.best_rank_by_depth.append(best.tolist())
         keep = torch.cat(keep_nodes) if keep_nodes else pair[:0]
         nodes, node_pair, node_transition = prev[keep], pair[keep], index[keep]
+    never_kept = best.isinf()
+    best[never_kept] = torch.tensor(stats.initial_rank, dtype=torch.float64)[never_kept]
     stats.best_rank, stats.depth_reached = best.tolist(), reached.tolist()
     stats.wall_s = time.perf_counter() - t_start
     data = torch.cat(out) if out else transitions(env, goal_states[:0], torch.zeros(0, dtype=torch.long),

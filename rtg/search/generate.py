@@ -23,15 +23,15 @@ __all__ = ["generate_dataset", "summary_table"]
 
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 4,
                      depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = 0.02, pairs: int = 8,
-                     seed: int = 0, progress: bool = True) -> dict:
+                     seed: int = 0, progress: bool = True, patience: int = 1) -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
 
     Args:
         out: dataset directory.
         task: one of ``rtg.TASKS``.
         transitions: stop once the dataset holds at least this many (>= 1).
-        breadth, depth, min_improvement, gap_tolerance: :func:`rtg.search.beam_search` settings
-            (the beam ablation of the paper's Figure 9 varies breadth and depth).
+        breadth, depth, min_improvement, gap_tolerance, patience: :func:`rtg.search.beam_search`
+            settings (the beam ablation of the paper's Figure 9 varies breadth and depth).
         pairs: pairs searched together in one round (>= 1).
         seed: base seed of the rounds.
         progress: show a progress bar (transitions, rate, ETA).
@@ -44,7 +44,7 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
     out = Path(out)
     config = {"task": task, "breadth": breadth, "depth": depth, "min_improvement": min_improvement,
-              "gap_tolerance": gap_tolerance, "pairs": pairs, "seed": seed}
+              "gap_tolerance": gap_tolerance, "patience": patience, "pairs": pairs, "seed": seed}
     if (out / "metadata.json").exists():
         meta = read_metadata(out, task)
         if meta["config"] != config:
@@ -65,7 +65,8 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         targets = env.task.sample_initial_states(pairs, gen)
         bar.set_description(f"round {r}")
         data, stats = beam_search(env, goals, targets, breadth=breadth, depth=depth, min_improvement=min_improvement,
-                                  gap_tolerance=gap_tolerance, return_stats=True, progress=bar.update)
+                                  gap_tolerance=gap_tolerance, patience=patience, return_stats=True,
+                                  progress=bar.update)
         write_shard(out, r, data)
         rounds[r] = {
             "round": r, "transitions": data.batch_size[0], "expansions": stats.expansions,

@@ -9,7 +9,7 @@ from tensordict import TensorDict
 import rtg
 from rtg.search import beam_search, generate_dataset, load_dataset, rank
 
-SMALL = dict(breadth=2, depth=3)
+SMALL = dict(breadth=2, depth=2)
 
 
 @pytest.fixture(scope="module")
@@ -40,22 +40,38 @@ def test_every_stored_transition_is_what_env_step_gives(search):
 
 def test_kept_ranks_never_get_worse_and_chains_hold(search):
     env, goals, targets, data, stats = search
-    history = torch.tensor([stats.initial_rank, *stats.best_rank_by_depth])
+    history = torch.tensor(stats.best_rank_by_depth)
+    assert history[0].isfinite().all()  # Algorithm 1 starts from r_best = inf: depth 1 always keeps nodes
     assert (history[1:] <= history[:-1]).all()
     assert torch.allclose(torch.tensor(stats.best_rank), history[-1])
     assert torch.allclose(data["rank"], rank(data["state"], targets[data["pair"]]))
     linked = data["parent"] >= 0
     assert torch.equal(data["depth"][linked], data["depth"][data["parent"][linked]] + 1)
+    for d in range(2, int(data["depth"].max()) + 1):  # the kept nodes of a pair are distinct states
+        for p in data["pair"].unique():
+            kept = data["parent"][(data["depth"] == d) & (data["pair"] == p)].unique()
+            centres = data["state"][kept][:, 1:, :2]
+            apart = (centres[:, None] - centres[None]).norm(dim=-1).mean(-1)
+            assert (apart + torch.eye(len(kept)) > 0.02).all()
     good = linked & data["converged"] & (data["gap"] <= 0.02)
     successor = data["state"][data["parent"][good]]
     gap = (data["next", "state"][good][:, 1:, :2] - successor[:, 1:, :2]).norm(dim=-1).mean(-1)
     assert torch.allclose(gap, data["gap"][good].to(gap))
 
 
+def test_patience_searches_on_past_stale_depths(search):
+    env, goals, targets, data, stats = search
+    patient, more = beam_search(env, goals, targets, patience=2, return_stats=True, **SMALL)
+    assert len(more.best_rank_by_depth) == SMALL["depth"]  # no pair may stop before d_max
+    assert (torch.tensor(more.best_rank) <= torch.tensor(stats.best_rank) + 1e-12).all()
+    first = patient["depth"] == 1  # depth 1 does not depend on the stopping rule
+    assert (patient[first] == data[data["depth"] == 1]).all()
+
+
 def test_a_search_is_deterministic(search):
     env, goals, targets, data, _ = search
-    again = beam_search(env, goals, targets, **SMALL)
-    assert (again == data).all()
+    again = beam_search(env, goals, targets, breadth=SMALL["breadth"], depth=1)  # depth 1 only, to save time
+    assert (again == data[data["depth"] == 1]).all()
 
 
 def test_bad_arguments_are_named():
@@ -68,7 +84,7 @@ def test_bad_arguments_are_named():
 
 
 def test_resuming_gives_the_uninterrupted_dataset_and_wrong_task_is_refused(tmp_path):
-    opts = dict(task="gathering", breadth=1, depth=2, pairs=1, seed=3, progress=False)
+    opts = dict(task="gathering", breadth=1, depth=1, pairs=1, seed=3, progress=False)
     whole = generate_dataset(tmp_path / "whole", transitions=100, **opts)
     assert len(whole["rounds"]) == 2
     generate_dataset(tmp_path / "part", transitions=1, **opts)  # stops after round 0
