@@ -4,8 +4,10 @@
 
 Reads every ``<runs>/<method>-<algo>/seed*/metrics.jsonl`` written by ``recipes/train.py``; writes
 ``<runs>/<metric>.png`` (one curve per method, the band is ± one std over seeds) and
-``<runs>/summary.csv`` (one row per run: method, seed, interactions, final success rate, episode
-length and return).
+``<runs>/summary.csv`` (one row per run: method, seed, env interactions, gradient steps, final
+success rate, episode length and return). The x axis is the run's budget in interactions: for the
+offline methods (BC, CQL), which never interact, the gradient steps an online run of that many
+interactions takes.
 """
 
 from __future__ import annotations
@@ -18,6 +20,11 @@ from pathlib import Path
 import numpy as np
 
 METRICS = ("success_rate", "episode_length", "return")
+
+
+def budget(row: dict) -> int:
+    """The row's x coordinate (logs written before the budget column have only ``interactions``)."""
+    return row.get("budget", row["interactions"])
 
 
 def label(run_dir: str) -> str:
@@ -53,13 +60,13 @@ def main() -> None:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for method, seeds in sorted(runs.items()):
-        steps = sorted(set.intersection(*(set(r["interactions"] for r in rows) for rows in seeds.values())))
-        values = np.array([[next(r[args.metric] for r in rows if r["interactions"] == s) for s in steps]
+        steps = sorted(set.intersection(*(set(map(budget, rows)) for rows in seeds.values())))
+        values = np.array([[next(r[args.metric] for r in rows if budget(r) == s) for s in steps]
                            for rows in seeds.values()])
         mean, std = values.mean(0), values.std(0)
         ax.plot(steps, mean, label=f"{method} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
-    ax.set_xlabel("environment interactions")
+    ax.set_xlabel("environment interactions (offline methods: gradient steps × train frequency)")
     ax.set_ylabel(args.metric.replace("_", " "))
     ax.set_title(args.runs.name)
     ax.grid(alpha=0.3)
@@ -70,11 +77,11 @@ def main() -> None:
 
     with (args.runs / "summary.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["method", "seed", "interactions", *METRICS])
+        w.writerow(["method", "seed", "interactions", "grad_steps", *METRICS])
         for method, seeds in sorted(runs.items()):
             for seed, rows in sorted(seeds.items()):
                 last = rows[-1]
-                w.writerow([method, seed, last["interactions"], *(last[m] for m in METRICS)])
+                w.writerow([method, seed, last["interactions"], last["grad_steps"], *(last[m] for m in METRICS)])
     print(f"wrote {out} and {args.runs / 'summary.csv'}")
 
 

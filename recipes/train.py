@@ -5,12 +5,17 @@
 ``--method rtg``: every batch is exactly half online, half RTG data (each side prioritized), and
 half the episode resets start from RTG states; ``vanilla``: online data only; ``iher``: online
 data learning from the implicit-HER reward (success still measured with the true reward);
-``random``: like ``rtg`` with as many random-policy transitions in place of the RTG data. The RTG
-dataset is loaded from ``--dataset`` (default ``data/<task>``) or generated there first.
+``random``: like ``rtg`` with as many random-policy transitions in place of the RTG data;
+``rtg_dr``: ``rtg`` with domain-randomised initial states (train and evaluation, paper App. D);
+``rcg`` and ``backplay``: start-state curricula (Brownian starts from the goal; an RTG chain);
+``bc`` and ``cql``: offline on the RTG data, with the gradient steps an online run of
+``--interactions`` would take and no env interaction. The RTG dataset is loaded from
+``--dataset`` (default ``data/<task>``) or generated there first.
 ``--algo td3`` trains on the continuous push (x, y, Δx, Δy) with ``vanilla``, ``iher`` or
 ``random`` (RTG for continuous pushes needs continuous reverse steps, which do not converge yet).
 Evaluation every ``--eval-interval`` interactions runs the greedy policy from a fixed seeded set
-of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<algo>/seed<k>/``:
+of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<algo>/seed<k>/``
+(``<method>`` alone for ``bc`` and ``cql``):
 ``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one row per evaluation), a
 checkpoint (the run resumes from it when started again with the same options) and, with
 ``--wandb``, an offline W&B run. Every default below is the paper's value where it gives one.
@@ -30,12 +35,18 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import METHODS, evaluate, iher_rewards, make_dqn, make_td3, random_transitions
+from rtg.algos import (METHODS, StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc,
+                       make_cql, make_dqn, make_td3, random_transitions, rcg_stages)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
-from rtg.search import generate_dataset, load_dataset
+from rtg.search import generate_dataset, load_dataset, read_metadata
+from rtg.search.figures import chain
 
 GAMMA = {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}  # Table 2
+DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # App. D, object shifts in U(±δ)²
 ALGOS = ("dqn", "ddqn", "td3")
+TD3_METHODS = ("vanilla", "iher", "random")  # the others need discrete RTG data or discrete Brownian pushes
+DATA_METHODS = ("rtg", "random", "rtg_dr", "backplay", "bc", "cql")  # read (or generate) the RTG dataset
+OFFLINE_METHODS = ("bc", "cql")
 REPLAY_KEYS = ["observation", "state", "action", ("next", "observation"), ("next", "state"), ("next", "reward"),
                ("next", "done"), ("next", "terminated"), ("next", "truncated")]
 
@@ -60,6 +71,9 @@ class Config:
     target_update_interval: int = 2_500  # gradient steps (10k interactions)
     offline_fraction: float = 0.5
     reset_fraction: float = 0.5
+    domain_randomization: float = -1.0  # rtg_dr; -1: App. D's value for the task
+    curriculum_threshold: float = 0.5  # rcg / backplay: success rate that advances a stage
+    curriculum_window: int = 100  # rcg / backplay: finished episodes that rate is taken over
     dataset: str = ""  # default data/<task>
     dataset_transitions: int = 49_144  # generated when the dataset is missing
     eval_interval: int = 25_000
@@ -85,43 +99,63 @@ def parse() -> Config:
     for name, ok, allowed in checks:
         if not ok:
             parser.error(f"--{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
-    if cfg.algo == "td3" and cfg.method == "rtg":
-        parser.error("--algo td3 needs continuous reverse steps for --method rtg, which do not converge yet; "
-                     "use --method vanilla, iher or random")
+    if cfg.algo == "td3" and cfg.method not in TD3_METHODS:
+        parser.error(f"--algo td3 runs --method {' / '.join(TD3_METHODS)}; {cfg.method!r} needs discrete pushes "
+                     "(continuous reverse steps do not converge yet)")
     if cfg.interactions < cfg.num_envs or cfg.eval_interval < 1 or cfg.train_frequency < 1:
         parser.error("--interactions must be >= --num-envs, and --eval-interval, --train-frequency >= 1")
     return cfg
 
 
 def train(cfg: Config) -> Path:
-    run = Path(cfg.out) / cfg.task / f"{cfg.method}-{cfg.algo}" / f"seed{cfg.seed}"
+    offline_only = cfg.method in OFFLINE_METHODS
+    name = cfg.method if offline_only else f"{cfg.method}-{cfg.algo}"
+    run = Path(cfg.out) / cfg.task / name / f"seed{cfg.seed}"
     run.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     gamma = GAMMA[cfg.task] if cfg.gamma < 0 else cfg.gamma
     mode = "continuous" if cfg.algo == "td3" else "discrete"
-    env = rtg.make_env(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed, action_mode=mode)
-    eval_env = rtg.make_env(cfg.task, num_envs=cfg.eval_episodes, seed=cfg.eval_seed, action_mode=mode)
+    shifts = {}
+    if cfg.method == "rtg_dr":
+        shifts["domain_randomization"] = (DOMAIN_RANDOMIZATION[cfg.task] if cfg.domain_randomization < 0
+                                          else cfg.domain_randomization)
+    env = rtg.make_env(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed, action_mode=mode, **shifts)
+    eval_env = rtg.make_env(cfg.task, num_envs=cfg.eval_episodes, seed=cfg.eval_seed, action_mode=mode, **shifts)
     eval_states = eval_env.task.sample_initial_states(cfg.eval_episodes, torch.Generator().manual_seed(cfg.eval_seed))
 
     # ---- replay: online PER, plus the RTG dataset as the offline PER side and the reset pool
     online = prioritized_buffer(min(cfg.buffer_size, cfg.interactions), seed=cfg.seed)
     offline_fraction = 0.0
     offline = prioritized_buffer(1, seed=cfg.seed + 1)  # never sampled at offline fraction 0
-    if cfg.method in ("rtg", "random"):
+    dataset_id = None
+    if cfg.method in DATA_METHODS:
         path = Path(cfg.dataset or f"data/{cfg.task}")
         if not (path / "metadata.json").exists():
             generate_dataset(path, cfg.task, cfg.dataset_transitions, seed=cfg.seed)
         data = load_dataset(path, cfg.task)
+        dataset_id = {k: read_metadata(path, cfg.task)[k] for k in ("config", "transitions", "rtg_version")}
         if cfg.method == "random":  # the same amount of random-exploration data
             data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed, action_mode=mode)
+        elif cfg.method == "bc":
+            data = demonstrations(data)
+    if cfg.method in ("rtg", "random", "rtg_dr", "bc", "cql"):
         offline = prioritized_buffer(data.batch_size[0], data=data.select(*REPLAY_KEYS), seed=cfg.seed + 1)
+        offline_fraction = 1.0 if offline_only else cfg.offline_fraction
+    if cfg.method in ("rtg", "random", "rtg_dr"):
         env.set_reset_pool(data["state"], cfg.reset_fraction)
-        offline_fraction = cfg.offline_fraction
+    curriculum = None
+    if cfg.method in ("rcg", "backplay"):
+        stages = rcg_stages(env, seed=cfg.seed) if cfg.method == "rcg" else backplay_stages(chain(data))
+        curriculum = StartCurriculum(env, stages, cfg.curriculum_threshold, cfg.curriculum_window)
     rb = MixedReplayBuffer(online, offline, offline_fraction, batch_size=cfg.batch_size)
 
     hidden = [int(h) for h in cfg.hidden.split(",")]
     if cfg.algo == "td3":
         agent = make_td3(env, gamma, cfg.lr, num_cells=hidden)
+    elif cfg.method == "bc":
+        agent = make_bc(env, cfg.lr, num_cells=hidden)
+    elif cfg.method == "cql":
+        agent = make_cql(env, gamma, cfg.lr, num_cells=hidden, target_update_interval=cfg.target_update_interval)
     else:
         agent = make_dqn(env, gamma, cfg.lr, double=cfg.algo == "ddqn", num_cells=hidden, eps_init=cfg.eps_init,
                          eps_end=cfg.eps_end, eps_steps=int(cfg.eps_fraction * cfg.interactions),
@@ -129,12 +163,18 @@ def train(cfg: Config) -> Path:
 
     # ---- resume
     ckpt_path = run / "checkpoint.pt"
-    interactions, grad_steps, next_eval, timing = 0, 0, cfg.eval_interval, {"sim": 0.0, "sample": 0.0, "grad": 0.0}
+    # budget: loop progress in interactions; equal to the env interactions, except that the offline
+    # methods take the same gradient steps without interacting
+    budget, interactions, grad_steps = 0, 0, 0
+    next_eval, timing = cfg.eval_interval, {"sim": 0.0, "sample": 0.0, "grad": 0.0}
     td = env.reset()
     if ckpt_path.exists():
         ckpt = torch.load(ckpt_path, weights_only=False)
         if ckpt["config"] | {"stop_after": 0} != dataclasses.asdict(cfg) | {"stop_after": 0}:
             raise SystemExit(f"{ckpt_path} belongs to a run with other options; use another --out")
+        if ckpt.get("dataset") != dataset_id:
+            raise SystemExit(f"{ckpt_path} was trained on another dataset ({ckpt.get('dataset')}), not {dataset_id}; "
+                             "use another --out")
         agent.load_state_dict(ckpt["agent"])
         rb.online.load_state_dict(ckpt["online"])
         if offline_fraction:
@@ -145,26 +185,32 @@ def train(cfg: Config) -> Path:
         torch.set_rng_state(ckpt["torch_rng"])
         td = env.reset(ckpt["td"].clone(), set_state=True)  # (reset writes into its input)
         td["step_count"] = ckpt["td"]["step_count"]  # the episodes continue where they were
-        interactions, grad_steps, next_eval, timing = (ckpt[k] for k in ("interactions", "grad_steps", "next_eval",
-                                                                         "timing"))
-    logger = MetricsLog(run, resume_at=interactions)
+        if curriculum is not None:
+            curriculum.load_state_dict(ckpt["curriculum"])
+        budget, interactions, grad_steps, next_eval, timing = (
+            ckpt[k] for k in ("budget", "interactions", "grad_steps", "next_eval", "timing"))
+    logger = MetricsLog(run, resume_at=budget)
     wandb_run = _wandb(cfg, run) if cfg.wandb else None
 
-    bar = tqdm(total=cfg.interactions, initial=interactions, unit="it", dynamic_ncols=True, mininterval=2.0)
+    bar = tqdm(total=cfg.interactions, initial=budget, unit="it", dynamic_ncols=True, mininterval=2.0)
     losses: list[float] = []
     owed = 0.0  # gradient steps due
-    while interactions < cfg.interactions:
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            td = agent.policy(td)
-        out, td = env.step_and_maybe_reset(td)
-        timing["sim"] += time.perf_counter() - t0
-        stored = out.select(*REPLAY_KEYS)
-        rb.extend(iher_rewards(env, stored) if cfg.method == "iher" else stored)
-        agent.exploration.step(cfg.num_envs)
-        interactions += cfg.num_envs
+    while budget < cfg.interactions:
+        if not offline_only:
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                td = agent.policy(td)
+            out, td = env.step_and_maybe_reset(td)
+            timing["sim"] += time.perf_counter() - t0
+            stored = out.select(*REPLAY_KEYS)
+            rb.extend(iher_rewards(env, stored) if cfg.method == "iher" else stored)
+            agent.exploration.step(cfg.num_envs)
+            interactions += cfg.num_envs
+            if curriculum is not None:
+                curriculum.record(out["next", "done"][:, 0], out["next", "terminated"][:, 0])
+        budget += cfg.num_envs
         bar.update(cfg.num_envs)
-        if interactions < cfg.learning_starts:
+        if budget < cfg.learning_starts:
             continue
         owed += cfg.num_envs / cfg.train_frequency
         while owed >= 1:
@@ -173,28 +219,34 @@ def train(cfg: Config) -> Path:
             batch = rb.sample()
             t1 = time.perf_counter()
             losses.append(agent.update(batch))
-            rb.update_tensordict_priority(batch)
+            if "td_error" in batch.keys():  # (BC writes none: its sampling stays uniform)
+                rb.update_tensordict_priority(batch)
             timing["sample"] += t1 - t0
             timing["grad"] += time.perf_counter() - t1
             grad_steps += 1
-        if interactions >= next_eval or interactions >= cfg.interactions:
+        if budget >= next_eval or budget >= cfg.interactions:
             next_eval += cfg.eval_interval
-            row = {"interactions": interactions, "grad_steps": grad_steps, **evaluate(eval_env, agent.greedy, eval_states),
-                   "loss": sum(losses) / max(len(losses), 1),
+            row = {"budget": budget, "interactions": interactions, "grad_steps": grad_steps,
+                   **evaluate(eval_env, agent.greedy, eval_states), "loss": sum(losses) / max(len(losses), 1),
                    **{f"time_{k}_s": v for k, v in timing.items()}}
+            if curriculum is not None:
+                row["curriculum_stage"] = curriculum.stage
             losses.clear()
             logger.write(row)
             if wandb_run is not None:
-                wandb_run.log(row, step=interactions)
+                wandb_run.log(row, step=budget)
             bar.set_postfix(success=f"{row['success_rate']:.2f}", loss=f"{row['loss']:.2e}")
-            torch.save({"config": dataclasses.asdict(cfg), "agent": agent.state_dict(), "online": rb.online.state_dict(),
+            torch.save({"config": dataclasses.asdict(cfg), "dataset": dataset_id, "agent": agent.state_dict(),
+                        "online": rb.online.state_dict(),
                         "offline": rb.offline.state_dict() if offline_fraction else None,
                         "env_rng": env.rng.get_state(), "torch_rng": torch.get_rng_state(), "td": td.clone(),
                         "buffer_rng": [rb.online._rng.get_state(), rb.offline._rng.get_state()],
-                        "interactions": interactions, "grad_steps": grad_steps, "next_eval": next_eval,
-                        "timing": timing}, ckpt_path.with_suffix(".tmp"))
+                        "budget": budget, "interactions": interactions, "grad_steps": grad_steps,
+                        "next_eval": next_eval, "timing": timing,
+                        "curriculum": curriculum.state_dict() if curriculum is not None else None},
+                       ckpt_path.with_suffix(".tmp"))
             ckpt_path.with_suffix(".tmp").replace(ckpt_path)
-            if cfg.stop_after and interactions >= cfg.stop_after:
+            if cfg.stop_after and budget >= cfg.stop_after:
                 break
     bar.close()
     if wandb_run is not None:
@@ -205,15 +257,16 @@ def train(cfg: Config) -> Path:
 class MetricsLog:
     """One row per evaluation, appended to ``metrics.csv`` and ``metrics.jsonl`` (flushed each time).
 
-    ``resume_at``: interactions of the checkpoint a run resumes from (0: a fresh run); rows written
-    after that checkpoint, before an interruption, are dropped so the resumed curve has no duplicates.
+    ``resume_at``: budget of the checkpoint a run resumes from (0: a fresh run); rows written after
+    that checkpoint, before an interruption, are dropped so the resumed curve has no duplicates.
     """
 
     def __init__(self, run: Path, resume_at: int = 0):
         self.csv, self.jsonl = run / "metrics.csv", run / "metrics.jsonl"
         rows = []
         if resume_at and self.jsonl.exists():
-            rows = [r for r in map(json.loads, self.jsonl.read_text().splitlines()) if r["interactions"] <= resume_at]
+            rows = [r for r in map(json.loads, self.jsonl.read_text().splitlines())
+                    if r.get("budget", r["interactions"]) <= resume_at]
         for f in (self.csv, self.jsonl):
             f.unlink(missing_ok=True)
         for r in rows:

@@ -15,15 +15,17 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, EGreedyModule, QValueActor
-from torchrl.objectives import DQNLoss, HardUpdate, ValueEstimators
+from torchrl.objectives import DQNLoss, HardUpdate, LossModule, ValueEstimators
 
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["METHODS", "DQNAgent", "evaluate", "make_dqn"]
+__all__ = ["METHODS", "DQNAgent", "evaluate", "make_dqn", "q_network"]
 
 # rtg: the RTG dataset in the mixed replay and the reset pool; vanilla: online data only; iher: online
-# data with the implicit-HER reward; random: like rtg with random-policy transitions instead
-METHODS = ("rtg", "vanilla", "iher", "random")
+# data with the implicit-HER reward; random: like rtg with random-policy transitions instead; rtg_dr:
+# rtg with domain-randomised initial states; rcg, backplay: start-state curricula (rtg.algos.curricula);
+# bc, cql: offline on the RTG data (rtg.algos.offline)
+METHODS = ("rtg", "vanilla", "iher", "random", "rtg_dr", "rcg", "backplay", "bc", "cql")
 
 
 @dataclass
@@ -33,23 +35,34 @@ class DQNAgent:
     qnet: QValueActor
     policy: TensorDictSequential
     exploration: EGreedyModule
-    loss: DQNLoss
+    loss: LossModule  # DQNLoss, or DiscreteCQLLoss (rtg.algos.offline)
     target_update: HardUpdate
     optimizer: torch.optim.Optimizer
+
+    @classmethod
+    def assemble(cls, env: PushEnv, qnet: QValueActor, loss: LossModule, target_update: HardUpdate, lr: float,
+                 eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 35_000) -> DQNAgent:
+        """The agent around ``qnet`` and ``loss``: ε-greedy exploration and Adam on the loss's parameters."""
+        exploration = EGreedyModule(env.action_spec_unbatched, eps_init=eps_init, eps_end=eps_end,
+                                    annealing_num_steps=eps_steps)
+        optimizer = torch.optim.Adam(loss.parameters(), lr=lr, fused=True)
+        return cls(qnet, TensorDictSequential(qnet, exploration), exploration, loss, target_update, optimizer)
 
     @property
     def greedy(self) -> QValueActor:
         return self.qnet
 
     def update(self, batch: TensorDict) -> float:
-        """One gradient step on ``batch``; writes ``batch["td_error"]`` as |δ| (for priorities)."""
+        """One gradient step on ``batch`` (the sum of the loss's ``loss*`` terms); writes
+        ``batch["td_error"]`` as |δ| (for priorities)."""
         out = self.loss(batch)
+        loss = sum(v for k, v in out.items() if k.startswith("loss"))
         self.optimizer.zero_grad(set_to_none=True)
-        out["loss"].backward()
+        loss.backward()
         self.optimizer.step()
         self.target_update.step()
-        batch.set("td_error", batch.get("td_error").detach().sqrt())  # DQNLoss writes δ²
-        return float(out["loss"].detach())
+        batch.set("td_error", batch.get("td_error").detach().sqrt())  # the TorchRL losses write δ²
+        return float(loss.detach())
 
     def state_dict(self) -> dict:
         return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(),
@@ -82,20 +95,22 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
         >>> agent.policy(env.reset())["action"].shape
         torch.Size([2])
     """
-    if env.action_mode != "discrete":
-        raise ValueError("DQN needs a discrete-action env (action_mode='discrete')")
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"gamma must be in [0, 1), got {gamma}")
-    spec = env.action_spec_unbatched
-    mlp = MLP(in_features=env.task.observation_size, out_features=env.num_actions, num_cells=list(num_cells),
-              activation_class=torch.nn.ReLU)
-    qnet = QValueActor(mlp, in_keys=["observation"], spec=spec)
-    exploration = EGreedyModule(spec, eps_init=eps_init, eps_end=eps_end, annealing_num_steps=eps_steps)
+    qnet = q_network(env, num_cells)
     loss = DQNLoss(qnet, loss_function="l2", delay_value=True, double_dqn=double)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     target = HardUpdate(loss, value_network_update_interval=target_update_interval)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=lr, fused=True)
-    return DQNAgent(qnet, TensorDictSequential(qnet, exploration), exploration, loss, target, optimizer)
+    return DQNAgent.assemble(env, qnet, loss, target, lr, eps_init, eps_end, eps_steps)
+
+
+def q_network(env: PushEnv, num_cells=(512, 512, 128)) -> QValueActor:
+    """The MLP from observations to one value per discrete push, as a greedy TorchRL Q actor."""
+    if env.action_mode != "discrete":
+        raise ValueError("a Q network needs a discrete-action env (action_mode='discrete')")
+    mlp = MLP(in_features=env.task.observation_size, out_features=env.num_actions, num_cells=list(num_cells),
+              activation_class=torch.nn.ReLU)
+    return QValueActor(mlp, in_keys=["observation"], spec=env.action_spec_unbatched)
 
 
 @torch.no_grad()

@@ -1,4 +1,4 @@
-"""DQN / DDQN: the loss decreases on a fixed batch; the training recipe runs, logs, resumes."""
+"""DQN / DDQN / CQL / BC: the loss decreases on a fixed batch; the training recipe runs, logs, resumes."""
 
 import importlib.util
 import json
@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 
 import rtg
-from rtg.algos import evaluate, make_dqn
+from rtg.algos import evaluate, make_bc, make_cql, make_dqn
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -29,13 +29,17 @@ def test_each_loss_decreases_on_a_fixed_batch():
     batch = env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
                                 ("next", "done"), ("next", "terminated"))
     batch["next", "reward"][:8] = 1.0  # some signal to fit
-    for double in (False, True):
+    makers = {"dqn": lambda: make_dqn(env, 0.8, 1e-3, double=False, num_cells=(64,), target_update_interval=10_000),
+              "ddqn": lambda: make_dqn(env, 0.8, 1e-3, double=True, num_cells=(64,), target_update_interval=10_000),
+              "cql": lambda: make_cql(env, 0.8, 1e-3, num_cells=(64,), target_update_interval=10_000),
+              "bc": lambda: make_bc(env, 1e-3, num_cells=(64,))}
+    for name, make in makers.items():
         torch.manual_seed(0)
-        agent = make_dqn(env, gamma=0.8, lr=1e-3, double=double, num_cells=(64,), target_update_interval=10_000)
+        agent = make()
         first = agent.update(batch.clone())
-        for _ in range(50):
+        for _ in range(200):
             last = agent.update(batch.clone())
-        assert last < 0.5 * first, (double, first, last)
+        assert last < 0.5 * first, (name, first, last)
 
 
 def test_evaluate_counts_success_at_the_first_step():
@@ -61,8 +65,11 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     runs = [("ddqn", m) for m in rtg.algos.METHODS] + [("dqn", "vanilla"), ("td3", "vanilla"), ("td3", "random")]
     for algo, method in runs:
         run = _run(recipe, tmp_path / "full", method, 800, tmp_path / "data", algo=algo)
+        assert run.parent.name == (method if method in recipe.OFFLINE_METHODS else f"{method}-{algo}")
         rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-        assert [r["interactions"] for r in rows] == [400, 800]
+        assert [r["budget"] for r in rows] == [400, 800]
+        assert [r["interactions"] for r in rows] == ([0, 0] if method in recipe.OFFLINE_METHODS else [400, 800])
+        assert rows[-1]["grad_steps"] == (800 - 200) // 4 + 2  # every 4 interactions after learning_starts
         assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)
         assert (run / "metrics.csv").read_text().count("\n") == 3
     full = [json.loads(line) for line in (tmp_path / "full/gathering/rtg-ddqn/seed0/metrics.jsonl").read_text().splitlines()]
