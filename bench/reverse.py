@@ -1,8 +1,11 @@
-"""Reverse-simulator benchmark: one 48-candidate expansion (every action of a goal state) per task.
+"""Reverse-simulator benchmark: 48-candidate expansions (every action of a goal state) per task.
 
 For each task and each of ``--goals`` goal states (``task.sample_goal_states``), all 48 discrete
-actions are reversed in one batched ``ReverseSimulator.reverse`` call. Reported: wall time,
-ms per candidate, converged / infeasible / iteration-cap counts, SQP iterations of converged
+actions are reversed in one batched ``ReverseSimulator.reverse`` call; then the expansions of
+``--batch`` goal states go in one call of ``batch × 48`` candidates, as the beam search batches
+them (its rows report wall time per 48-candidate expansion). An untimed expansion of another goal
+state per task runs first (warm-up: numba's cached kernels load, thread pools start). Reported: wall time,
+ms per candidate, converged / infeasible / iteration-cap / saddle counts, SQP iterations of converged
 candidates (median, max), constraint violation and replay gap (median over converged), and
 whether any predecessor overlaps or is non-finite. (The block-tridiagonal solver itself is
 benchmarked by ``bench/linalg.py``.)
@@ -12,7 +15,7 @@ Peer: the first converged Gathering candidate is solved again, alone, by
 from the same initial guess; the table gives both times and violations.
 
 Usage:
-    python bench/reverse.py [--tasks gathering sorting artmanip] [--goals 1] [--max-iterations 100]
+    python bench/reverse.py [--tasks gathering sorting artmanip] [--goals 1] [--batch 8] [--max-iterations 100]
 
 Writes bench/results/reverse.json next to this file.
 """
@@ -35,11 +38,13 @@ from rtg.envs import decode_discrete
 from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
 
 
-def expansion(task: str, goal_seed: int, max_iterations: int) -> dict:
+def expansion(task: str, goal_seeds: list[int], max_iterations: int) -> dict:
+    """Every action of each goal state ``task.sample_goal_states(1, seed)``, all in one call."""
     env = rtg.make_env(task, num_envs=1, seed=0)
-    goal = env.task.sample_goal_states(1, torch.Generator().manual_seed(goal_seed))
+    goal = torch.cat([env.task.sample_goal_states(1, torch.Generator().manual_seed(g)) for g in goal_seeds])
     rs = ReverseSimulator(env, SQPOptions(max_iterations=max_iterations))
-    states, actions = goal.expand(env.num_actions, -1, -1).clone(), torch.arange(env.num_actions)
+    states = goal.repeat_interleave(env.num_actions, 0)
+    actions = torch.arange(env.num_actions).repeat(len(goal_seeds))
     t0 = time.perf_counter()
     out = rs.reverse(states, actions)
     wall = time.perf_counter() - t0
@@ -47,8 +52,8 @@ def expansion(task: str, goal_seed: int, max_iterations: int) -> dict:
     counts = {name: int((out["status"] == i).sum()) for i, name in enumerate(STATUS)}
     med = lambda t: statistics.median(t.tolist()) if t.numel() else None
     return {
-        "task": task, "goal_seed": goal_seed, "candidates": env.num_actions, "wall_s": wall,
-        "ms_per_candidate": 1e3 * wall / env.num_actions, **counts,
+        "task": task, "goal_seeds": goal_seeds, "candidates": states.shape[0], "wall_s": wall,
+        "wall_s_per_expansion": wall / len(goal_seeds), "ms_per_candidate": 1e3 * wall / states.shape[0], **counts,
         "iterations_median": med(out["iterations"][conv].double()),
         "iterations_max": int(out["iterations"].max()),
         "violation_median": med(out["constraint_violation"][conv]),
@@ -114,21 +119,25 @@ def slsqp_peer(task: str = "gathering", goal_seed: int = 0) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=list(rtg.TASKS), choices=rtg.TASKS)
-    parser.add_argument("--goals", type=int, default=1)
+    parser.add_argument("--goals", type=int, default=1, help="expansions timed one by one per task")
+    parser.add_argument("--batch", type=int, default=8, help="expansions timed together in one call")
     parser.add_argument("--max-iterations", type=int, default=100)
     args = parser.parse_args()
     rows = []
-    print(f"{'task':>10} {'wall s':>7} {'ms/cand':>8} {'conv':>5} {'infeas':>6} {'cap':>4} {'its med':>7} "
-          f"{'gap med':>9} {'overlap':>7}")
+    print(f"{'task':>10} {'goals':>7} {'s / 48':>7} {'ms/cand':>8} {'conv':>5} {'infeas':>6} {'cap':>4} {'saddle':>6} "
+          f"{'its med':>7} {'gap med':>9} {'overlap':>7}")
     for task in args.tasks:
-        for g in range(args.goals):
-            r = expansion(task, g, args.max_iterations)
+        expansion(task, [10_000], args.max_iterations)  # warm-up, untimed
+        runs = [[g] for g in range(args.goals)] + ([list(range(args.batch))] if args.batch > 1 else [])
+        for seeds in runs:
+            r = expansion(task, seeds, args.max_iterations)
             rows.append(r)
             gap = "-" if r["gap_median"] is None else f"{r['gap_median']:.1e}"
             its = "-" if r["iterations_median"] is None else f"{r['iterations_median']:.0f}"
-            print(f"{task:>10} {r['wall_s']:>7.2f} {r['ms_per_candidate']:>8.1f} {r['converged']:>5} "
-                  f"{r['infeasible']:>6} {r['iteration_cap']:>4} {its:>7} {gap:>9} {r['overlapping_predecessors']:>7}",
-                  flush=True)
+            goals = str(seeds[0]) if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]}"
+            print(f"{task:>10} {goals:>7} {r['wall_s_per_expansion']:>7.2f} {r['ms_per_candidate']:>8.1f} "
+                  f"{r['converged']:>5} {r['infeasible']:>6} {r['iteration_cap']:>4} {r['saddle']:>6} {its:>7} {gap:>9} "
+                  f"{r['overlapping_predecessors']:>7}", flush=True)
     peer = slsqp_peer()
     print(f"single candidate (gathering, action {peer['action']}): ours {peer['ours_s']:.2f} s, violation "
           f"{peer['ours_violation']:.1e}, {peer['ours_iterations']} its | SLSQP {peer['slsqp_s']:.2f} s, violation "
@@ -136,8 +145,8 @@ def main() -> None:
           f"SLSQP / ours = {peer['speedup']:.1f}x", flush=True)
     out = Path(__file__).parent / "results" / "reverse.json"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({"command": f"python bench/reverse.py --goals {args.goals} --max-iterations "
-                                          f"{args.max_iterations}",
+    out.write_text(json.dumps({"command": f"python bench/reverse.py --goals {args.goals} --batch {args.batch} "
+                                          f"--max-iterations {args.max_iterations}",
                                "machine": platform.processor() or platform.machine(), "results": rows, "slsqp_peer": peer},
                               indent=2))
     print(f"wrote {out}")

@@ -15,12 +15,17 @@ from tensordict import TensorDict
 
 from rtg.envs.dynamics import decode_discrete
 from rtg.envs.push_env import PushEnv
-from rtg.reverse.sqp import STATUS, SQPOptions, StagedProblem, solve_sqp
+from rtg.reverse.sqp import STATUS as SQP_STATUS
+from rtg.reverse.sqp import SQPOptions, StagedProblem, solve_sqp
 from rtg.reverse.trajectory import PushTrajectory
 from rtg.sim import drive_pusher
 from rtg.sim.scenes import PARKED, overlapping_pairs
 
 __all__ = ["STATUS", "ReverseSimulator"]
+
+# the solver's statuses, plus "saddle": the constraints hold, but some sub-step sits at a saddle of the
+# incremental potential, which the forward minimisation slides off (the replay then lands elsewhere)
+STATUS = (*SQP_STATUS, "saddle")
 
 
 class ReverseSimulator:
@@ -92,17 +97,22 @@ class ReverseSimulator:
         staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, gradient,
                                problem.pinned, problem.rows)
         result = solve_sqp(staged, v0, self.options, active=plausible)
+        status = result.status.clone()
+        converged = status == STATUS.index("converged")
+        if converged.any():
+            rows = converged.nonzero().squeeze(-1)
+            status[rows[self._at_saddle(problem, result.v[rows], rows)]] = STATUS.index("saddle")
+        converged = status == STATUS.index("converged")
         p = problem.poses(result.v)
         prev = torch.zeros_like(flat)
         prev[:, :, :3] = p[:, 0]
         prev[:, 0, :3] = torch.tensor([*PARKED, 0.0], dtype=prev.dtype)
         replayed, push_valid = self._replay(prev, action, discrete)
         gap = (replayed[:, 1:, :2] - flat[:, 1:, :2]).norm(dim=-1).mean(-1)
-        converged = result.status == STATUS.index("converged")
         out = {
             "prev_state": prev, "replayed_state": replayed, "push_valid": push_valid, "gap": gap,
             "converged": converged,
-            "status": result.status, "iterations": result.iterations, "constraint_violation": result.violation,
+            "status": status, "iterations": result.iterations, "constraint_violation": result.violation,
             "controls": self._controls(problem, result.v),
         }
         if diagnostics:
@@ -111,6 +121,19 @@ class ReverseSimulator:
             out["violation_history"] = hist
         return TensorDict(out, batch_size=[flat.shape[0]]).reshape(*lead) if lead else TensorDict(
             {k: v[0] for k, v in out.items()}, batch_size=[])
+
+    @staticmethod
+    def _at_saddle(problem: PushTrajectory, v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """``(b,)`` whether some sub-step of each (converged) trajectory is a saddle of Ψ.
+
+        Λ_k = ∇Ψ(p_k) = 0 holds there, but ∂Λ_k/∂p_k = ∇²Ψ has a negative eigenvalue, so the forward
+        push, which minimises Ψ, does not stay on the trajectory: typically a flat face pushed
+        head-on, whose straight path is an unstable equilibrium that the replay turns away from.
+        The last sub-step is left out (its object poses are given, not variables).
+        """
+        n = 3 * problem.bodies
+        hessian = problem.jacobians(v, idx).own[:, 1:-1, :n, :n]
+        return torch.linalg.eigvalsh(0.5 * (hessian + hessian.transpose(-1, -2))).amin((-1, -2)) < 0
 
     def objective_gradient(self, problem: PushTrajectory) -> torch.Tensor:
         """``g`` of the linear objective ``gᵀv`` (paper Eq. 6): the objects' start poses, weighted along

@@ -128,3 +128,16 @@ def test_batched_candidates_equal_one_by_one_and_thomas_equals_cyclic():
     assert torch.equal(cyclic["status"], batched["status"])
     assert torch.allclose(cyclic["prev_state"], batched["prev_state"], atol=1e-6)
 
+
+
+def test_a_saddle_of_the_step_potential_is_not_a_converged_predecessor():
+    # Goal seed 3 of Gathering: actions 36 and 47 (flat faces pushed head-on) satisfy every constraint,
+    # but at an unstable equilibrium that the forward push leaves, so their replay lands elsewhere.
+    env = rtg.make_env("gathering", num_envs=1, seed=0)
+    goal = env.task.sample_goal_states(1, torch.Generator().manual_seed(3))
+    out = ReverseSimulator(env).reverse(goal.expand(48, -1, -1).clone(), torch.arange(48))
+    saddle = out["status"] == STATUS.index("saddle")
+    assert saddle.nonzero().squeeze(-1).tolist() == [36, 47]
+    assert (out["constraint_violation"][saddle] <= 1e-9).all() and not out["converged"][saddle].any()
+    assert (out["gap"][saddle] > 0.02).all()  # the physical consequence, measured by replay
+    assert out["converged"].any() and (out["gap"][out["converged"]] < 1e-6).all()
