@@ -184,6 +184,7 @@ class ReverseSimulator:
             touching = overlapping_pairs(self.sim, probe) & (i == 0)
             pushed[:, j[(i == 0)]] = touching[:, i == 0]
         for _ in range(n):
+            pushed = self._with_chains(pushed)
             poses = end[:, None, :, :3].expand(B, h + 1, n, 3).clone()
             shift = -(back[:, :, None, None] * d[:, None, None, :]) * pushed[:, None, :, None]
             poses[..., :2] += shift
@@ -210,12 +211,7 @@ class ReverseSimulator:
         simulated path, with the pusher's, is translated and turned so that it ends at its given pose.
         Every sub-step then satisfies the forward conditions up to those offsets and the bodies left out."""
         B, n = end.shape[0], problem.bodies
-        joints = self.sim.scene.joint_bodies
-        for _ in range(joints.shape[0]):  # a hinged body moves with its whole chain
-            linked = pushed[:, joints[:, 0]] | pushed[:, joints[:, 1]]
-            pushed = pushed.clone()
-            pushed[:, joints[:, 0]] |= linked
-            pushed[:, joints[:, 1]] |= linked
+        pushed = self._with_chains(pushed)
         alone = torch.zeros_like(end)
         alone[:, :, :3] = poses[:, 0]
         far = torch.tensor(PARKED, dtype=end.dtype) + 10.0 * torch.arange(1, n + 1, dtype=end.dtype)[:, None]
@@ -232,6 +228,17 @@ class ReverseSimulator:
         settled[:, :, 0] = traj[:, :, 0]
         settled[:, :, 0, :2] += lead_shift[:, None]
         return problem.pack(settled, q + lead_shift)
+
+    def _with_chains(self, pushed: torch.Tensor) -> torch.Tensor:
+        """``pushed (B, N)`` grown by every body hinged to a pushed one, transitively: a chain moves
+        as a whole (moving one link alone would open its hinges by the push stride)."""
+        joints = self.sim.scene.joint_bodies
+        pushed = pushed.clone()
+        for _ in range(joints.shape[0]):
+            linked = pushed[:, joints[:, 0]] | pushed[:, joints[:, 1]]
+            pushed[:, joints[:, 0]] |= linked
+            pushed[:, joints[:, 1]] |= linked
+        return pushed
 
     def _hit_bodies(self, poses: torch.Tensor, pushed: torch.Tensor) -> torch.Tensor:
         """``(B, N)`` bodies overlapping a pushed body at some stage (and ahead of it)."""
