@@ -86,7 +86,7 @@ def test_bad_arguments_are_named():
 def test_resuming_gives_the_uninterrupted_dataset_and_wrong_task_is_refused(tmp_path):
     opts = dict(task="gathering", breadth=1, depth=1, pairs=1, seed=3, progress=False)
     whole = generate_dataset(tmp_path / "whole", transitions=100, **opts)
-    assert len(whole["rounds"]) == 2
+    assert len(whole["rounds"]) >= 2  # so that resuming after round 0 has rounds left to do
     generate_dataset(tmp_path / "part", transitions=1, **opts)  # stops after round 0
     (tmp_path / "part" / "shards" / ".00001.tmp").mkdir()  # an interrupted round 1
     resumed = generate_dataset(tmp_path / "part", transitions=100, **opts)
