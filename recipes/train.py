@@ -46,7 +46,9 @@ DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # Ap
 ALGOS = ("dqn", "ddqn", "td3")
 TD3_METHODS = ("vanilla", "iher", "random")  # the others need discrete RTG data or discrete Brownian pushes
 DATA_METHODS = ("rtg", "random", "rtg_dr", "backplay", "bc", "cql")  # read (or generate) the RTG dataset
-OFFLINE_METHODS = ("bc", "cql")
+REPLAY_METHODS = ("rtg", "random", "rtg_dr", "bc", "cql")  # sample from an offline buffer
+RESET_POOL_METHODS = ("rtg", "random", "rtg_dr")  # start half the episodes from the offline states
+OFFLINE_METHODS = ("bc", "cql")  # never interact
 REPLAY_KEYS = ["observation", "state", "action", ("next", "observation"), ("next", "state"), ("next", "reward"),
                ("next", "done"), ("next", "terminated"), ("next", "truncated")]
 
@@ -138,10 +140,10 @@ def train(cfg: Config) -> Path:
             data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed, action_mode=mode)
         elif cfg.method == "bc":
             data = demonstrations(data)
-    if cfg.method in ("rtg", "random", "rtg_dr", "bc", "cql"):
+    if cfg.method in REPLAY_METHODS:
         offline = prioritized_buffer(data.batch_size[0], data=data.select(*REPLAY_KEYS), seed=cfg.seed + 1)
         offline_fraction = 1.0 if offline_only else cfg.offline_fraction
-    if cfg.method in ("rtg", "random", "rtg_dr"):
+    if cfg.method in RESET_POOL_METHODS:
         env.set_reset_pool(data["state"], cfg.reset_fraction)
     curriculum = None
     if cfg.method in ("rcg", "backplay"):

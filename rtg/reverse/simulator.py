@@ -98,9 +98,8 @@ class ReverseSimulator:
                                problem.pinned, problem.rows)
         result = solve_sqp(staged, v0, self.options, active=plausible)
         status = result.status.clone()
-        converged = status == STATUS.index("converged")
-        if converged.any():
-            rows = converged.nonzero().squeeze(-1)
+        rows = (status == STATUS.index("converged")).nonzero().squeeze(-1)
+        if rows.numel():
             status[rows[self._at_saddle(problem, result.v[rows], rows)]] = STATUS.index("saddle")
         converged = status == STATUS.index("converged")
         p = problem.poses(result.v)

@@ -7,13 +7,13 @@ transition of the environment even when the optimiser missed; the candidates tha
 predecessors (converged, and replay within ``gap_tolerance`` of the node) are ranked by
 ``r(s) = ‖s − s0*‖_M`` (object centres only) and the best ``breadth`` *distinct* ones of each pair
 become its next active nodes (two candidates within ``gap_tolerance`` of each other, typically the
-same pushes in another order, count once). A pair stops at ``depth`` or when its best rank improves by less than
-``min_improvement`` (line 16), so the best rank it keeps never gets worse. As in Algorithm 1 the best
-rank starts at infinity, so every pair expands its goal at least once, even when no single push
-brings its state closer to the target. ``patience`` > 1 lets a pair go on through that many
-depths without enough improvement (it keeps expanding its current top nodes, and its best rank
-stays the best seen) before it stops: an object packed in the goal cluster often only comes out
-after another one has made way, a step that brings no object closer. ``patience=1`` is Algorithm 1.
+same pushes in another order, count once). A pair stops at ``depth`` or when its best rank
+improves by less than ``min_improvement`` (line 16), so the best rank it keeps never gets worse.
+As in Algorithm 1 the best rank starts at infinity, so every pair expands its goal at least once,
+even when no single push brings its state closer to the target. ``patience`` > 1 lets a pair go
+on through that many depths without enough improvement (it keeps expanding its current top nodes;
+its best rank stays the best seen); ``patience=1`` is Algorithm 1. (On one round of 8 Gathering
+pairs, patience 3 left the median closure unchanged for 2.3× the transitions.)
 """
 
 from __future__ import annotations
