@@ -14,6 +14,11 @@ Neither pivots between blocks, so a symmetric indefinite matrix can meet a singu
 that batch element then comes back non-finite (the others are unaffected).
 ``shift`` regularises such a matrix to quasi-definite (add +δ on primal and -δ on dual entries of
 the diagonal) and ``refine`` runs iterative refinement against the unshifted matrix.
+
+``coupling`` says that the off-diagonal blocks are zero outside one sub-block: a KKT matrix ordered
+by stage as ``(v_k, μ_k)`` couples stage k to stage k-1 only through ``∂E_k/∂v_{k-1}`` (rows μ_k,
+columns v_{k-1}). Thomas then solves for and updates that sub-block alone: ``S_k⁻¹ U_k`` needs b/2
+right-hand sides instead of b, and the Schur update touches a quarter of ``S_{k+1}``.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ def block_tridiag_solve(
     method: str = "auto",
     shift: torch.Tensor | None = None,
     refine: int = 0,
+    coupling: tuple[slice, slice] | None = None,
 ) -> torch.Tensor:
     """Solve ``A x = rhs`` for block-tridiagonal ``A``, batched over leading dimensions.
 
@@ -45,6 +51,9 @@ def block_tridiag_solve(
         shift: optional ``(..., n, b)`` added to the diagonal before factorising (quasi-definite
             regularisation, e.g. ``+δ`` on primal and ``-δ`` on dual entries).
         refine: iterative-refinement steps against the unshifted matrix (>= 0).
+        coupling: ``(rows, cols)`` slices of a block such that every ``lower[k]`` is zero outside
+            ``[rows, cols]`` and every ``upper[k]`` outside ``[cols, rows]`` (see the module notes;
+            used by ``"thomas"``, a promise about zeros that is not checked).
 
     Returns:
         ``x`` shaped like ``rhs``.
@@ -62,10 +71,13 @@ def block_tridiag_solve(
         >>> torch.allclose(block_tridiag_solve(diag, lower, rhs, method="cyclic"), x)
         True
     """
-    upper, vector = _check(diag, lower, rhs, upper, method, shift, refine)
+    upper, vector = _check(diag, lower, rhs, upper, method, shift, refine, coupling)
     f = rhs[..., None] if vector else rhs
-    factorise = _cyclic if (method == "cyclic" or (method == "auto" and diag.is_cuda)) else _thomas
-    solve = factorise(diag if shift is None else diag + torch.diag_embed(shift), lower, upper)
+    shifted = diag if shift is None else diag + torch.diag_embed(shift)
+    if method == "cyclic" or (method == "auto" and diag.is_cuda):
+        solve = _cyclic(shifted, lower, upper)
+    else:
+        solve = _thomas(shifted, lower, upper, *(coupling or (slice(None), slice(None))))
     x = solve(f)
     for _ in range(refine):  # against the unshifted matrix, reusing the factorisation
         x = x + solve(f - block_tridiag_matmul(diag, lower, x, upper))
@@ -86,7 +98,10 @@ def block_tridiag_matmul(diag, lower, x, upper=None) -> torch.Tensor:
     return out[..., 0] if vector else out
 
 
-def _check(diag, lower, rhs, upper, method, shift, refine):
+def _check(diag, lower, rhs, upper, method, shift, refine, coupling):
+    if coupling is not None and not (isinstance(coupling, tuple) and len(coupling) == 2
+                                     and all(isinstance(c, slice) for c in coupling)):
+        raise ValueError(f"coupling must be a (rows, cols) pair of slices or None, got {coupling!r}")
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if not isinstance(refine, int) or refine < 0:
@@ -116,22 +131,30 @@ def _lu(a):
     return lu, pivots
 
 
-def _thomas(diag, lower, upper):
-    """Block LU: ``S_0 = D_0``, ``S_k = D_k - L_{k-1} S_{k-1}⁻¹ U_{k-1}``; returns the two-sweep solve."""
+def _thomas(diag, lower, upper, rows: slice, cols: slice):
+    """Block LU: ``S_0 = D_0``, ``S_k = D_k - L_{k-1} S_{k-1}⁻¹ U_{k-1}``; returns the two-sweep solve.
+
+    Only the ``[rows, cols]`` part of ``L`` and the ``[cols, rows]`` part of ``U`` are used (the
+    rest is zero), so ``W_k = S_k⁻¹ U_k`` is kept for the columns ``rows`` alone."""
     n = diag.shape[-3]
+    low = lower[..., rows, cols]  # (..., n-1, r, c)
     factors = [_lu(diag[..., 0, :, :])]
-    w = []  # S_k⁻¹ U_k
+    w = []  # S_k⁻¹ U_k[:, rows]
     for k in range(1, n):
-        w.append(torch.linalg.lu_solve(*factors[-1], upper[..., k - 1, :, :]))
-        factors.append(_lu(diag[..., k, :, :] - lower[..., k - 1, :, :] @ w[-1]))
+        w.append(torch.linalg.lu_solve(*factors[-1], upper[..., k - 1, :, rows]))
+        s = diag[..., k, :, :].clone()
+        s[..., rows, rows] -= low[..., k - 1, :, :] @ w[-1][..., cols, :]
+        factors.append(_lu(s))
 
     def solve(f):
         g = [torch.linalg.lu_solve(*factors[0], f[..., 0, :, :])]
         for k in range(1, n):
-            g.append(torch.linalg.lu_solve(*factors[k], f[..., k, :, :] - lower[..., k - 1, :, :] @ g[-1]))
+            fk = f[..., k, :, :].clone()
+            fk[..., rows, :] -= low[..., k - 1, :, :] @ g[-1][..., cols, :]
+            g.append(torch.linalg.lu_solve(*factors[k], fk))
         x = [g[-1]]
         for k in range(n - 2, -1, -1):
-            x.append(g[k] - w[k] @ x[-1])
+            x.append(g[k] - w[k] @ x[-1][..., rows, :])
         return torch.stack(x[::-1], -3)
 
     return solve

@@ -165,7 +165,8 @@ def _kkt_step(jac, gradient: torch.Tensor, pinned: torch.Tensor, rows: torch.Ten
     lower = value.new_zeros(B, S - 1, 2 * n, 2 * n)
     lower[..., n:, :n] = prev  # block (k, k-1): rows μ_k, columns v_{k-1}
     rhs = torch.cat([-gradient * (1 - pinned), -value * rows], -1)
-    x = block_tridiag_solve(diag, lower, rhs, method=options.method, refine=options.refine)
+    x = block_tridiag_solve(diag, lower, rhs, method=options.method, refine=options.refine,
+                            coupling=(slice(n, None), slice(0, n)))  # stages couple through ∂E_k/∂v_{k-1} only
     return x[..., :n], x[..., n:]
 
 

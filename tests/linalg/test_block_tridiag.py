@@ -99,6 +99,27 @@ def test_singular_pivot_block_needs_the_quasi_definite_shift():
         assert relative_residual(diag, lower, x, rhs) <= 1e-10, method
 
 
+@pytest.mark.parametrize("n", [1, 2, 17, 64])
+def test_sparse_coupling_matches_dense_on_sqp_structured_kkt(n):
+    """The SQP's quasi-definite KKT [[ρI, Aᵀ], [A, −ρI]] with A block lower-bidiagonal: stages couple
+    only through ∂E_k/∂v_{k-1} (rows μ_k, columns v_{k-1}), which ``coupling`` exploits."""
+    gen = torch.Generator().manual_seed(n)
+    nv, batch, rho = 7, 3, 1e-3
+    own = torch.randn(batch, n, nv, nv, generator=gen, dtype=f64)
+    diag = torch.zeros(batch, n, 2 * nv, 2 * nv, dtype=f64)
+    diag[..., :nv, :nv] = rho * torch.eye(nv, dtype=f64)
+    diag[..., nv:, :nv], diag[..., :nv, nv:] = own, own.transpose(-1, -2)
+    diag[..., nv:, nv:] = -rho * torch.eye(nv, dtype=f64)
+    lower = torch.zeros(batch, n - 1, 2 * nv, 2 * nv, dtype=f64)
+    lower[..., nv:, :nv] = torch.randn(batch, n - 1, nv, nv, generator=gen, dtype=f64)
+    rhs = torch.randn(batch, n, 2 * nv, generator=gen, dtype=f64)
+    ref = torch.linalg.solve(dense(diag, lower), rhs.flatten(-2)).unflatten(-1, (n, 2 * nv))
+    x = block_tridiag_solve(diag, lower, rhs, method="thomas", coupling=(slice(nv, None), slice(0, nv)),
+                            refine=1)
+    assert relative_residual(diag, lower, x, rhs) <= 1e-10
+    assert torch.allclose(x, ref, rtol=1e-8, atol=1e-8)
+
+
 def test_unsymmetric_upper_and_float32():
     gen = torch.Generator().manual_seed(4)
     diag, lower = random_spd(2, 10, 4, gen)
@@ -123,3 +144,5 @@ def test_bad_shapes_and_arguments_are_named():
         block_tridiag_solve(torch.zeros(4, 3), torch.zeros(3, 3, 3), torch.zeros(4, 3))
     with pytest.raises(ValueError, match="refine must be"):
         block_tridiag_solve(diag, torch.zeros(3, 3, 3), torch.zeros(4, 3), refine=-1)
+    with pytest.raises(ValueError, match="coupling must be"):
+        block_tridiag_solve(diag, torch.zeros(3, 3, 3), torch.zeros(4, 3), coupling=(0, 3))
