@@ -39,8 +39,8 @@ class ReverseSimulator:
         backend: how the constraints are evaluated: ``"auto"``, ``"torch"`` (the differentiable
             reference) or ``"compiled"`` (the forward push's numba kernels; see
             :mod:`rtg.reverse.trajectory`).
-        settle: refine the straight-push initial guess by simulating the push forward with only the
-            pushed bodies (see ``_settled``; measured 55 → 66 of 384 Gathering candidates converged).
+        settle: shooting rounds that refine the straight-push initial guess by simulating the push
+            forward with only the pushed bodies (see ``_settled``); 0 keeps the straight guess.
 
     Example:
         >>> import torch, rtg
@@ -53,7 +53,7 @@ class ReverseSimulator:
     """
 
     def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float = 1e-3,
-                 backend: str = "auto", settle: bool = True):
+                 backend: str = "auto", settle: int = 6):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":
@@ -62,7 +62,9 @@ class ReverseSimulator:
         self.options = options or SQPOptions()
         self.objective_weight = float(objective_weight)
         self.substeps = env.dynamics.substeps
-        self.backend, self.settle = backend, settle
+        if not isinstance(settle, int) or settle < 0:
+            raise ValueError(f"settle must be an integer >= 0, got {settle!r}")
+        self.backend, self.settle = backend, int(settle)
 
     def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False) -> TensorDict:
         """Predecessors of ``state (..., N, 6)`` under ``action`` (``(...)`` discrete or ``(..., 4)`` continuous).
@@ -197,36 +199,67 @@ class ReverseSimulator:
         v = problem.pack(poses, q)
         plausible = problem.valid(v, torch.arange(B))
         if self.settle:
-            settled = self._settled(problem, end, poses, q, pushed)
-            better = problem.valid(settled, torch.arange(B))
+            settled, better = self._settled(problem, end, poses, pushed)
             v[better] = settled[better]
             plausible |= better
         return v, plausible
 
-    def _settled(self, problem: PushTrajectory, end: torch.Tensor, poses: torch.Tensor, q: torch.Tensor,
-                 pushed: torch.Tensor) -> torch.Tensor:
-        """The straight-push guess made dynamically consistent: the push is simulated forward with
-        only the pushed bodies present (the others parked far away), and each pushed body's
-        simulated path, with the pusher's, is translated and turned so that it ends at its given pose.
-        Every sub-step then satisfies the forward conditions up to those offsets and the bodies left out."""
+    def _settled(self, problem: PushTrajectory, end: torch.Tensor, poses: torch.Tensor, pushed: torch.Tensor
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The straight-push guess made dynamically consistent, by shooting: the push is simulated
+        forward with only the pushed bodies present (the others parked far away), and each pushed
+        body's simulated path, with the pusher's, is translated and turned so that it ends at its
+        given pose. Every sub-step then satisfies the forward conditions up to the turn and the
+        bodies left out. Further rounds (``settle``) shoot again from a corrected start: translated
+        by the position miss (exact for a push in free space) and turned by a secant step on the
+        angle miss (the push turns the body, so the start angle is a root of a 1-D equation).
+
+        Returns the stage variables of the round with the smallest miss, and whether some round gave
+        a collision-free guess.
+        """
         B, n = end.shape[0], problem.bodies
         pushed = self._with_chains(pushed)
-        alone = torch.zeros_like(end)
-        alone[:, :, :3] = poses[:, 0]
         far = torch.tensor(PARKED, dtype=end.dtype) + 10.0 * torch.arange(1, n + 1, dtype=end.dtype)[:, None]
-        alone[:, :, :2] = torch.where(pushed[..., None], alone[:, :, :2], far)
-        out = drive_pusher(self.sim, alone, q, problem.displacement, problem.h)
-        traj = out.trajectory.clone()  # (B, h+1, n, 3)
-        offset = end[:, :, :3] - traj[:, -1]
-        offset[..., 2] = torch.atan2(torch.sin(offset[..., 2]), torch.cos(offset[..., 2]))
         lead = torch.where(pushed.any(-1), pushed.float().argmax(-1), torch.zeros(B, dtype=torch.long))
-        lead_shift = offset[torch.arange(B), lead, :2]  # the pusher follows the first pushed body
-        settled = end[:, None, :, :3].expand_as(traj).clone()
-        moved = traj + offset[:, None]
-        settled = torch.where(pushed[:, None, :, None], moved, settled)
-        settled[:, :, 0] = traj[:, :, 0]
-        settled[:, :, 0, :2] += lead_shift[:, None]
-        return problem.pack(settled, q + lead_shift)
+        start = poses[:, 0].clone()
+        best_v = end.new_zeros(B, problem.h + 1, problem.nv)
+        best_miss = torch.full((B,), torch.inf, dtype=end.dtype)
+        last_angle, last_miss = start[..., 2].clone(), torch.full_like(start[..., 2], torch.nan)
+        rows = torch.arange(B)
+        for _ in range(self.settle):
+            q = problem.action_start(start[rows], rows)
+            alone = torch.zeros_like(end[rows])
+            alone[:, :, :3] = start[rows]
+            alone[:, :, :2] = torch.where(pushed[rows, :, None], alone[:, :, :2], far)
+            alone[:, 0, :2], alone[:, 0, 2] = q, 0.0
+            clear = ~overlapping_pairs(self.sim, alone).any(-1)
+            rows, q, alone = rows[clear], q[clear], alone[clear]
+            if rows.numel() == 0:
+                break
+            traj = drive_pusher(self.sim, alone, q, problem.displacement[rows], problem.h).trajectory
+            offset = end[rows, :, :3] - traj[:, -1]  # traj: (b, h+1, n, 3)
+            offset[..., 2] = torch.atan2(torch.sin(offset[..., 2]), torch.cos(offset[..., 2]))
+            mine = pushed[rows]
+            lead_shift = offset[torch.arange(rows.numel()), lead[rows], :2]  # the pusher follows the first pushed body
+            settled = torch.where(mine[:, None, :, None], traj + offset[:, None], end[rows, None, :, :3].expand_as(traj))
+            settled[:, :, 0] = traj[:, :, 0]
+            settled[:, :, 0, :2] += lead_shift[:, None]
+            v = problem.pack(settled, q + lead_shift)
+            miss = (offset.abs() * mine[..., None]).amax((-1, -2))
+            better = problem.valid(v, rows) & (miss < best_miss[rows])
+            best_v[rows[better]], best_miss[rows[better]] = v[better], miss[better]
+            going = miss > 1e-10  # a shot that lands is done
+            # the next start: translated by the position miss, turned by a secant step on the angle miss
+            angle, g = start[rows, :, 2], -offset[..., 2]
+            slope = (g - last_miss[rows]) / (angle - last_angle[rows])
+            step = torch.where(torch.isfinite(slope) & (slope.abs() > 1e-3), -g / slope, -g).clamp(-0.5, 0.5)
+            last_angle[rows], last_miss[rows] = angle, g
+            new = start[rows].clone()
+            new[..., :2] += offset[..., :2]
+            new[..., 2] += step
+            start[rows] = torch.where(mine[..., None], new, start[rows])
+            rows = rows[going]
+        return best_v, torch.isfinite(best_miss)
 
     def _with_chains(self, pushed: torch.Tensor) -> torch.Tensor:
         """``pushed (B, N)`` grown by every body hinged to a pushed one, transitively: a chain moves

@@ -50,6 +50,8 @@ class SQPOptions:
         damping_range: bounds of ρ.
         refine: iterative-refinement steps of the KKT solve.
         method: ``rtg.linalg`` method (``"auto"``, ``"thomas"``, ``"cyclic"``).
+        polish: undamped Newton steps taken after convergence, each kept only if it lowers ‖E‖∞
+            and stays admissible (the violation of a converged problem then ends near rounding level).
     """
 
     max_iterations: int = 100
@@ -62,6 +64,7 @@ class SQPOptions:
     damping_range: tuple[float, float] = (1e-12, 1e6)
     refine: int = 1
     method: str = "auto"
+    polish: int = 2
 
 
 class SQPResult(NamedTuple):
@@ -105,6 +108,9 @@ def solve_sqp(problem: StagedProblem, v0: torch.Tensor, options: SQPOptions = SQ
     violation = torch.full((B,), torch.inf, dtype=v.dtype)
     if running.any():
         violation[running] = problem.constraints(v[running], everyone[running]).abs().amax((-1, -2))
+    # ρ ≲ ‖E‖ from the start: a larger ρ biases the damped step's fixed point to E ≈ −ρA⁻ᵀg, which
+    # a nearly feasible start (an exact shooting guess) would be pushed up to and then stall at
+    rho = torch.minimum(rho, violation).clamp(*options.damping_range)
     history = []
     free = (~problem.pinned).to(v.dtype)
     for _ in range(options.max_iterations):
@@ -142,7 +148,26 @@ def solve_sqp(problem: StagedProblem, v0: torch.Tensor, options: SQPOptions = SQ
         running[idx[stalled]] = False
     done = running & (violation <= options.tolerance)
     status[done] = STATUS.index("converged")
+    _polish(problem, v, violation, (status == STATUS.index("converged")).nonzero().squeeze(-1), options)
     return SQPResult(v, status, iterations, violation, history)
+
+
+def _polish(problem: StagedProblem, v: torch.Tensor, violation: torch.Tensor, idx: torch.Tensor,
+            options: SQPOptions) -> None:
+    """Undamped Newton steps on the converged problems ``idx``, in place, each kept where it lowers ‖E‖∞."""
+    free = (~problem.pinned).to(v.dtype)
+    rho = torch.full((idx.numel(),), options.damping_range[0], dtype=v.dtype)
+    for _ in range(options.polish if idx.numel() else 0):
+        jac = problem.jacobians(v[idx], idx)
+        step, _ = _kkt_step(jac, torch.zeros_like(problem.gradient[idx]), problem.pinned, problem.rows, rho, options)
+        trial = v[idx] + step * free
+        ok = problem.valid(trial, idx)
+        c = torch.full_like(violation[idx], torch.inf)
+        if ok.any():
+            c[ok] = problem.constraints(trial[ok], idx[ok]).abs().amax((-1, -2))
+        better = c < violation[idx]
+        v[idx[better]], violation[idx[better]] = trial[better], c[better]
+        idx, rho = idx[better], rho[better]
 
 
 def _kkt_step(jac, gradient: torch.Tensor, pinned: torch.Tensor, rows: torch.Tensor, rho: torch.Tensor,

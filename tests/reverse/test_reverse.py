@@ -6,6 +6,7 @@ from tensordict import TensorDict
 import rtg
 from rtg.envs import decode_discrete
 from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
+from rtg.reverse.sqp import StagedProblem, solve_sqp
 from rtg.sim import pusher_start
 from rtg.sim.push import tracking_control
 
@@ -88,18 +89,25 @@ def test_stage_jacobians_match_finite_differences():
 
 
 def test_reversing_a_forward_push_recovers_a_predecessor_that_replays_exactly():
-    # with contact friction only the torch backend converges on this push (see rtg.reverse.compiled)
-    for physics, backend in (({"friction": 0.0}, "torch"), ({"friction": 0.0}, "compiled"), ({}, "torch")):
-        env, s0, s1 = _isolated_push(physics)
-        out = ReverseSimulator(env, backend=backend).reverse(s1, torch.tensor([0]))
-        assert bool(out["converged"][0]) and STATUS[int(out["status"][0])] == "converged"
-        assert float(out["constraint_violation"][0]) <= 1e-9
-        assert float(out["gap"][0]) < 1e-6
-        assert (out["prev_state"][0, 1:, :3] - s0[0, 1:, :3]).abs().max() < 1e-5
-        # the replayed transition is env.step from prev_state, bit for bit
-        td = env.reset(TensorDict({"state": out["prev_state"]}, [1]), set_state=True)
-        td["action"] = torch.tensor([0])
-        assert torch.equal(env.step(td)["next", "state"], out["replayed_state"])
+    # isolated pushes of object 1 (the unit square) from five start poses; the solver is local, so with
+    # contact friction one of the five (seed 1: the shot's start angle settles on a wrong branch) is missed
+    for physics, backend, least in (({"friction": 0.0}, "torch", 5), ({"friction": 0.0}, "compiled", 5),
+                                    ({}, "torch", 4), ({}, "compiled", 4)):
+        recovered = 0
+        for seed in range(1, 6):
+            env, s0, s1 = _isolated_push(physics, seed=seed)
+            out = ReverseSimulator(env, backend=backend).reverse(s1, torch.tensor([0]))
+            if not bool(out["converged"][0]):
+                continue
+            recovered += 1
+            assert STATUS[int(out["status"][0])] == "converged"
+            assert float(out["constraint_violation"][0]) <= 1e-9
+            assert float(out["gap"][0]) < 1e-6  # (not necessarily s0: a push can have several predecessors)
+            # the replayed transition is env.step from prev_state, bit for bit
+            td = env.reset(TensorDict({"state": out["prev_state"]}, [1]), set_state=True)
+            td["action"] = torch.tensor([0])
+            assert torch.equal(env.step(td)["next", "state"], out["replayed_state"])
+        assert recovered >= least, (physics, backend, recovered)
 
 
 def test_an_object_boxed_in_behind_is_infeasible_and_never_overlaps():
@@ -141,3 +149,33 @@ def test_a_saddle_of_the_step_potential_is_not_a_converged_predecessor():
     assert (out["constraint_violation"][saddle] <= 1e-9).all() and not out["converged"][saddle].any()
     assert (out["gap"][saddle] > 0.02).all()  # the physical consequence, measured by replay
     assert out["converged"].any() and (out["gap"][out["converged"]] < 1e-6).all()
+
+
+def test_a_nearly_feasible_start_converges_at_once():
+    # the damping starts at ρ <= ‖E‖: a larger ρ biases the damped step towards E ≈ −ρA⁻ᵀg, which
+    # a start this close (what an exact shooting guess gives) would be pushed up to and stall at
+    env, s0, _ = _isolated_push({"friction": 0.0})
+    problem, v = _forward_trajectory(env, s0, 0)
+    rs = ReverseSimulator(env)
+    staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, rs.objective_gradient(problem),
+                           problem.pinned, problem.rows)
+    start = v + 1e-7 * torch.randn(v.shape, generator=torch.Generator().manual_seed(0), dtype=f64) * ~problem.pinned
+    result = solve_sqp(staged, start, SQPOptions())
+    assert STATUS[int(result.status[0])] == "converged" and int(result.iterations[0]) <= 3
+
+
+def test_the_shooting_guess_of_a_push_in_free_space_is_the_forward_push():
+    # object 1 (the unit square) turns while it is pushed; shooting again from the corrected start
+    # angle lands on the given end pose, so the guess satisfies every constraint of the push
+    env, s0, s1 = _isolated_push(action=2, seed=4)
+    assert (s1[0, 1, 2] - s0[0, 1, 2]).abs() > 1e-3  # the push turns it
+    misses = {}
+    for rounds in (1, 8):
+        rs = ReverseSimulator(env, settle=rounds)
+        body, angle = decode_discrete(torch.tensor([2]), 6)
+        disp = 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+        problem = PushTrajectory(env.sim, s1, disp, rs.substeps, body=body)
+        v, plausible = rs._initial_guess(problem, s1, body)
+        assert bool(plausible[0])
+        misses[rounds] = float(problem.constraints(v, torch.arange(1)).abs().max())
+    assert misses[8] <= 1e-5 < 1.0 < misses[1]  # 1e-5: the forward push's own Newton tolerance
