@@ -252,7 +252,8 @@ class ReverseSimulator:
             # the next start: translated by the position miss, turned by a secant step on the angle miss
             angle, g = start[rows, :, 2], -offset[..., 2]
             slope = (g - last_miss[rows]) / (angle - last_angle[rows])
-            step = torch.where(torch.isfinite(slope) & (slope.abs() > 1e-3), -g / slope, -g).clamp(-0.5, 0.5)
+            step = torch.where(torch.isfinite(slope) & (slope.abs() > 1e-3), -g / slope, -g)
+            step = step.clamp(-0.5, 0.5)  # at most ~30° a round: the secant is only trusted locally
             last_angle[rows], last_miss[rows] = angle, g
             new = start[rows].clone()
             new[..., :2] += offset[..., :2]
