@@ -35,7 +35,7 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import (METHODS, StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc,
+from rtg.algos import (LOSS_FUNCTIONS, METHODS, StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc,
                        make_cql, make_dqn, make_td3, random_transitions, rcg_stages)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.search import generate_dataset, load_dataset, read_metadata
@@ -71,9 +71,14 @@ class Config:
     eps_end: float = 0.05
     eps_fraction: float = 0.1  # of the interactions
     target_update_interval: int = 2_500  # gradient steps (10k interactions)
+    loss: str = "l2"  # "l2" | "smooth_l1" (DQN / DDQN TD loss)
+    max_grad_norm: float = 0.0  # > 0: clip the gradient norm (DQN / DDQN)
+    priority_alpha: float = 0.6  # PER exponent of both replay sides (0: uniform sampling)
+    priority_beta: float = 0.4  # PER importance-weight exponent
     offline_fraction: float = 0.5
     reset_fraction: float = 0.5
     domain_randomization: float = -1.0  # rtg_dr; -1: App. D's value for the task
+    terminate_outside: bool = False  # end an episode when an object leaves the workspace (not in the paper)
     curriculum_threshold: float = 0.5  # rcg / backplay: success rate that advances a stage
     curriculum_window: int = 100  # rcg / backplay: finished episodes that rate is taken over
     dataset: str = ""  # default data/<task>
@@ -97,13 +102,15 @@ def parse() -> Config:
             parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default, help="(default: %(default)s)")
     cfg = Config(**vars(parser.parse_args()))
     checks = [("task", cfg.task in rtg.TASKS, rtg.TASKS), ("algo", cfg.algo in ALGOS, ALGOS),
-              ("method", cfg.method in METHODS, METHODS)]
+              ("method", cfg.method in METHODS, METHODS), ("loss", cfg.loss in LOSS_FUNCTIONS, LOSS_FUNCTIONS)]
     for name, ok, allowed in checks:
         if not ok:
             parser.error(f"--{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
     if cfg.algo == "td3" and cfg.method not in TD3_METHODS:
         parser.error(f"--algo td3 runs --method {' / '.join(TD3_METHODS)}; {cfg.method!r} needs discrete pushes "
                      "(continuous reverse steps do not converge yet)")
+    if not (cfg.priority_alpha >= 0 and 0 <= cfg.priority_beta <= 1 and cfg.max_grad_norm >= 0):
+        parser.error("--priority-alpha and --max-grad-norm must be >= 0 and --priority-beta in [0, 1]")
     if cfg.interactions < cfg.num_envs or cfg.eval_interval < 1 or cfg.train_frequency < 1:
         parser.error("--interactions must be >= --num-envs, and --eval-interval, --train-frequency >= 1")
     return cfg
@@ -117,7 +124,7 @@ def train(cfg: Config) -> Path:
     torch.manual_seed(cfg.seed)
     gamma = GAMMA[cfg.task] if cfg.gamma < 0 else cfg.gamma
     mode = "continuous" if cfg.algo == "td3" else "discrete"
-    shifts = {}
+    shifts = {"terminate_outside": cfg.terminate_outside}
     if cfg.method == "rtg_dr":
         shifts["domain_randomization"] = (DOMAIN_RANDOMIZATION[cfg.task] if cfg.domain_randomization < 0
                                           else cfg.domain_randomization)
@@ -126,9 +133,10 @@ def train(cfg: Config) -> Path:
     eval_states = eval_env.task.sample_initial_states(cfg.eval_episodes, torch.Generator().manual_seed(cfg.eval_seed))
 
     # ---- replay: online PER, plus the RTG dataset as the offline PER side and the reset pool
-    online = prioritized_buffer(min(cfg.buffer_size, cfg.interactions), seed=cfg.seed)
+    per = {"alpha": cfg.priority_alpha, "beta": cfg.priority_beta}
+    online = prioritized_buffer(min(cfg.buffer_size, cfg.interactions), seed=cfg.seed, **per)
     offline_fraction = 0.0
-    offline = prioritized_buffer(1, seed=cfg.seed + 1)  # never sampled at offline fraction 0
+    offline = prioritized_buffer(1, seed=cfg.seed + 1, **per)  # never sampled at offline fraction 0
     dataset_id = None
     if cfg.method in DATA_METHODS:
         path = Path(cfg.dataset or f"data/{cfg.task}")
@@ -141,7 +149,7 @@ def train(cfg: Config) -> Path:
         elif cfg.method == "bc":
             data = demonstrations(data)
     if cfg.method in REPLAY_METHODS:
-        offline = prioritized_buffer(data.batch_size[0], data=data.select(*REPLAY_KEYS), seed=cfg.seed + 1)
+        offline = prioritized_buffer(data.batch_size[0], data=data.select(*REPLAY_KEYS), seed=cfg.seed + 1, **per)
         offline_fraction = 1.0 if offline_only else cfg.offline_fraction
     if cfg.method in RESET_POOL_METHODS:
         env.set_reset_pool(data["state"], cfg.reset_fraction)
@@ -161,7 +169,8 @@ def train(cfg: Config) -> Path:
     else:
         agent = make_dqn(env, gamma, cfg.lr, double=cfg.algo == "ddqn", num_cells=hidden, eps_init=cfg.eps_init,
                          eps_end=cfg.eps_end, eps_steps=int(cfg.eps_fraction * cfg.interactions),
-                         target_update_interval=cfg.target_update_interval)
+                         target_update_interval=cfg.target_update_interval, loss_function=cfg.loss,
+                         max_grad_norm=cfg.max_grad_norm)
 
     # ---- resume
     ckpt_path = run / "checkpoint.pt"
@@ -172,7 +181,8 @@ def train(cfg: Config) -> Path:
     td = env.reset()
     if ckpt_path.exists():
         ckpt = torch.load(ckpt_path, weights_only=False)
-        if ckpt["config"] | {"stop_after": 0} != dataclasses.asdict(cfg) | {"stop_after": 0}:
+        # (options added since the checkpoint was written take their defaults)
+        if dataclasses.asdict(Config()) | ckpt["config"] | {"stop_after": 0} != dataclasses.asdict(cfg) | {"stop_after": 0}:
             raise SystemExit(f"{ckpt_path} belongs to a run with other options; use another --out")
         if ckpt.get("dataset") != dataset_id:
             raise SystemExit(f"{ckpt_path} was trained on another dataset ({ckpt.get('dataset')}), not {dataset_id}; "
@@ -209,7 +219,7 @@ def train(cfg: Config) -> Path:
             agent.exploration.step(cfg.num_envs)
             interactions += cfg.num_envs
             if curriculum is not None:
-                curriculum.record(out["next", "done"][:, 0], out["next", "terminated"][:, 0])
+                curriculum.record(out["next", "done"][:, 0], out["next", "reward"][:, 0] > 0)
         budget += cfg.num_envs
         bar.update(cfg.num_envs)
         if budget < cfg.learning_starts:

@@ -3,11 +3,11 @@ and the baselines: curricula (RCG, Backplay), offline learners (BC, discrete CQL
 
 from rtg.algos.baselines import iher_rewards, random_transitions
 from rtg.algos.curricula import StartCurriculum, backplay_stages, rcg_stages
-from rtg.algos.dqn import METHODS, DQNAgent, evaluate, make_dqn, q_network
+from rtg.algos.dqn import LOSS_FUNCTIONS, METHODS, DQNAgent, evaluate, make_dqn, q_network
 from rtg.algos.offline import BCAgent, demonstrations, make_bc, make_cql
 from rtg.algos.td3 import TD3Agent, make_td3
 
 __all__ = [
-    "METHODS", "BCAgent", "DQNAgent", "StartCurriculum", "TD3Agent", "backplay_stages", "demonstrations", "evaluate",
+    "LOSS_FUNCTIONS", "METHODS", "BCAgent", "DQNAgent", "StartCurriculum", "TD3Agent", "backplay_stages", "demonstrations", "evaluate",
     "iher_rewards", "make_bc", "make_cql", "make_dqn", "make_td3", "q_network", "random_transitions", "rcg_stages",
 ]

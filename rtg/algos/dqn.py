@@ -19,12 +19,13 @@ from torchrl.objectives import DQNLoss, HardUpdate, LossModule, ValueEstimators
 
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["METHODS", "DQNAgent", "evaluate", "make_dqn", "q_network"]
+__all__ = ["LOSS_FUNCTIONS", "METHODS", "DQNAgent", "evaluate", "make_dqn", "q_network"]
 
 # rtg: the RTG dataset in the mixed replay and the reset pool; vanilla: online data only; iher: online
 # data with the implicit-HER reward; random: like rtg with random-policy transitions instead; rtg_dr:
 # rtg with domain-randomised initial states; rcg, backplay: start-state curricula (rtg.algos.curricula);
 # bc, cql: offline on the RTG data (rtg.algos.offline)
+LOSS_FUNCTIONS = ("l2", "smooth_l1")
 METHODS = ("rtg", "vanilla", "iher", "random", "rtg_dr", "rcg", "backplay", "bc", "cql")
 
 
@@ -38,15 +39,18 @@ class DQNAgent:
     loss: LossModule  # DQNLoss, or DiscreteCQLLoss (rtg.algos.offline)
     target_update: HardUpdate
     optimizer: torch.optim.Optimizer
+    max_grad_norm: float = 0.0  # > 0: clip the gradient's global norm to this before each step
 
     @classmethod
     def assemble(cls, env: PushEnv, qnet: QValueActor, loss: LossModule, target_update: HardUpdate, lr: float,
-                 eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 35_000) -> DQNAgent:
+                 eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 35_000,
+                 max_grad_norm: float = 0.0) -> DQNAgent:
         """The agent around ``qnet`` and ``loss``: ε-greedy exploration and Adam on the loss's parameters."""
         exploration = EGreedyModule(env.action_spec_unbatched, eps_init=eps_init, eps_end=eps_end,
                                     annealing_num_steps=eps_steps)
         optimizer = torch.optim.Adam(loss.parameters(), lr=lr, fused=True)
-        return cls(qnet, TensorDictSequential(qnet, exploration), exploration, loss, target_update, optimizer)
+        return cls(qnet, TensorDictSequential(qnet, exploration), exploration, loss, target_update, optimizer,
+                   float(max_grad_norm))
 
     @property
     def greedy(self) -> QValueActor:
@@ -59,6 +63,8 @@ class DQNAgent:
         loss = sum(v for k, v in out.items() if k.startswith("loss"))
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if self.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.max_grad_norm)
         self.optimizer.step()
         self.target_update.step()
         batch.set("td_error", batch.get("td_error").detach().sqrt())  # the TorchRL losses write δ²
@@ -77,7 +83,7 @@ class DQNAgent:
 
 def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, num_cells=(512, 512, 128),
              eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 35_000,
-             target_update_interval: int = 2_500) -> DQNAgent:
+             target_update_interval: int = 2_500, loss_function: str = "l2", max_grad_norm: float = 0.0) -> DQNAgent:
     """A DQN (``double=False``) or Double DQN agent for a discrete-action env.
 
     Args:
@@ -87,6 +93,8 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
         num_cells: hidden sizes of the MLP.
         eps_init, eps_end, eps_steps: linear ε schedule over env interactions.
         target_update_interval: gradient steps between hard target-network updates.
+        loss_function: ``"l2"`` or ``"smooth_l1"`` (Huber) on the TD error.
+        max_grad_norm: > 0 clips the gradient's global norm (0: no clipping).
 
     Example:
         >>> import rtg
@@ -97,11 +105,15 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
     """
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+    if loss_function not in LOSS_FUNCTIONS:
+        raise ValueError(f"loss_function must be one of {LOSS_FUNCTIONS}, got {loss_function!r}")
+    if not max_grad_norm >= 0:
+        raise ValueError(f"max_grad_norm must be >= 0, got {max_grad_norm}")
     qnet = q_network(env, num_cells)
-    loss = DQNLoss(qnet, loss_function="l2", delay_value=True, double_dqn=double)
+    loss = DQNLoss(qnet, loss_function=loss_function, delay_value=True, double_dqn=double)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     target = HardUpdate(loss, value_network_update_interval=target_update_interval)
-    return DQNAgent.assemble(env, qnet, loss, target, lr, eps_init, eps_end, eps_steps)
+    return DQNAgent.assemble(env, qnet, loss, target, lr, eps_init, eps_end, eps_steps, max_grad_norm)
 
 
 def q_network(env: PushEnv, num_cells=(512, 512, 128)) -> QValueActor:
@@ -118,7 +130,8 @@ def evaluate(env: PushEnv, policy, states: torch.Tensor) -> dict:
     """Episodes of ``policy`` (a greedy Q actor or a deterministic actor, run in deterministic
     exploration mode) from ``states (env.num_envs, N, 6)``: success rate, mean length and return.
 
-    An episode ends at success (terminated) or at the env's horizon; its length counts pushes.
+    An episode ends at success (reward 1), at another termination (``terminate_outside``) or at
+    the env's horizon; its length counts pushes.
     """
     if states.shape[0] != env.num_envs:
         raise ValueError(f"states must hold one state per env ({env.num_envs}), got {states.shape[0]}")
@@ -133,7 +146,7 @@ def evaluate(env: PushEnv, policy, states: torch.Tensor) -> dict:
             nxt = out["next"]
             length += alive.float()
             ret += nxt["reward"][:, 0] * alive
-            success |= nxt["terminated"][:, 0] & alive
+            success |= (nxt["reward"][:, 0] > 0) & alive
             alive &= ~nxt["done"][:, 0]
             if not alive.any():
                 break

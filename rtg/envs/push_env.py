@@ -47,6 +47,9 @@ class PushEnv(EnvBase):
         substeps: simulator time steps per push.
         backend: ``"native"`` (rtg.sim) or ``"box2d"`` (the pybox2d twin, same semantics).
         workspace: half width of the square the continuous pusher start is bounded to.
+        terminate_outside: end an episode (terminated, reward 0) when a push leaves some object's
+            centre outside the ``workspace`` square, as an object falling off the table would (off
+            by default: the paper's tasks have no table edge).
         physics: keyword arguments for :class:`rtg.sim.Simulator`.
 
     Example:
@@ -74,6 +77,7 @@ class PushEnv(EnvBase):
         substeps: int = 10,
         backend: str = "native",
         workspace: float = 6.0,
+        terminate_outside: bool = False,
         physics: dict | None = None,
     ):
         if not isinstance(task, Task):
@@ -88,6 +92,7 @@ class PushEnv(EnvBase):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task, self.num_envs, self.action_mode, self.backend = task, int(num_envs), action_mode, backend
         self.horizon, self.push_stride, self.workspace = int(horizon), float(push_stride), float(workspace)
+        self.terminate_outside = bool(terminate_outside)
         self.sim = Simulator(task.scene, **(physics or {}))
         dynamics = Box2DDynamics if backend == "box2d" else NativeDynamics
         self.dynamics = dynamics(self.sim, push_stride, substeps)
@@ -193,10 +198,11 @@ class PushEnv(EnvBase):
             out = self.dynamics.continuous(state, action[:, :2].double(), action[:, 2:].double())
         moved = (out.state[:, 1:, :2] - state[:, 1:, :2]).norm(dim=-1)
         success = self.task.reward(out.state)[:, None]
+        terminated = success | self.outside(out.state)[:, None] if self.terminate_outside else success
         steps = tensordict.get("step_count").cpu() + 1
-        truncated = (steps >= self.horizon) & ~success
+        truncated = (steps >= self.horizon) & ~terminated
         self._current = out.state
-        return self._output(out.state, steps, moved, out.valid[:, None], success, truncated,
+        return self._output(out.state, steps, moved, out.valid[:, None], terminated, truncated,
                             reward=success.to(torch.float32))
 
     def _output(self, state, steps, moved, valid, terminated, truncated, reward=None) -> TensorDict:
@@ -210,6 +216,10 @@ class PushEnv(EnvBase):
         return TensorDict(data, batch_size=self.batch_size).to(self.device)
 
     # ------------------------------------------------------------------ helpers
+    def outside(self, state: torch.Tensor) -> torch.Tensor:
+        """``(...)`` bool: some object centre of ``state (..., N, 6)`` lies outside the workspace square."""
+        return (state[..., 1:, :2].abs() > self.workspace).any(-1).any(-1)
+
     def render(self, index: int = 0, size: int = 256) -> np.ndarray:
         """RGB ``(size, size, 3)`` uint8 image of env ``index``'s current state (no OpenGL needed)."""
         if not 0 <= index < self.num_envs:

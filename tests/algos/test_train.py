@@ -31,6 +31,8 @@ def test_each_loss_decreases_on_a_fixed_batch():
     batch["next", "reward"][:8] = 1.0  # some signal to fit
     makers = {"dqn": lambda: make_dqn(env, 0.8, 1e-3, double=False, num_cells=(64,), target_update_interval=10_000),
               "ddqn": lambda: make_dqn(env, 0.8, 1e-3, double=True, num_cells=(64,), target_update_interval=10_000),
+              "ddqn-huber-clipped": lambda: make_dqn(env, 0.8, 1e-3, num_cells=(64,), target_update_interval=10_000,
+                                                     loss_function="smooth_l1", max_grad_norm=1.0),
               "cql": lambda: make_cql(env, 0.8, 1e-3, num_cells=(64,), target_update_interval=10_000),
               "bc": lambda: make_bc(env, 1e-3, num_cells=(64,))}
     for name, make in makers.items():
@@ -40,6 +42,26 @@ def test_each_loss_decreases_on_a_fixed_batch():
         for _ in range(200):
             last = agent.update(batch.clone())
         assert last < 0.5 * first, (name, first, last)
+
+
+def test_gradient_clipping_bounds_the_norm_and_bad_options_are_named():
+    env = rtg.make_env("gathering", num_envs=16, seed=0)
+    td = env.reset()
+    td["action"] = torch.zeros(16, dtype=torch.long)
+    batch = env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
+                                ("next", "done"), ("next", "terminated"))
+    batch["next", "reward"][:] = 100.0  # a large TD error, so the raw gradient is far above the bound
+    agent = make_dqn(env, 0.8, num_cells=(32,), max_grad_norm=0.5)
+    agent.update(batch.clone())
+    norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in agent.loss.parameters() if p.grad is not None]))
+    assert norm <= 0.5 + 1e-5
+    for bad in ({"loss_function": "l1"}, {"max_grad_norm": -1.0}):
+        try:
+            make_dqn(env, 0.8, num_cells=(8,), **bad)
+        except ValueError as e:
+            assert next(iter(bad)) in str(e)
+        else:
+            raise AssertionError(f"{bad} was accepted")
 
 
 def test_evaluate_counts_success_at_the_first_step():

@@ -86,6 +86,20 @@ def test_rewards_and_flags_follow_the_task():
     assert torch.allclose(nxt["object_displacement"], moved)
 
 
+def test_terminate_outside_ends_the_episode_without_reward_when_an_object_leaves_the_workspace():
+    env = rtg.make_env("gathering", num_envs=8, seed=0, terminate_outside=True, workspace=4.0)
+    start = env.task.sample_initial_states(8, torch.Generator().manual_seed(3))
+    td = env.reset(TensorDict({"state": start}, [8]), set_state=True)
+    # push object 1 along +x (direction 0): those starting within one stride of the edge leave it
+    td["action"] = torch.zeros(8, dtype=torch.long)
+    nxt = env.step(td)["next"]
+    out = (nxt["state"][:, 1:, :2].abs() > 4.0).any(-1).any(-1)
+    assert out.any() and (~out).any()
+    assert torch.equal(env.outside(nxt["state"]), out)
+    assert torch.equal(nxt["terminated"][:, 0], out) and torch.equal(nxt["done"][:, 0], out)
+    assert not nxt["reward"].any() and not nxt["truncated"].any()
+
+
 def test_truncation_at_the_horizon():
     env = rtg.make_env("gathering", num_envs=2, seed=0, horizon=3)
     ro = env.rollout(10, break_when_any_done=True)

@@ -1,0 +1,98 @@
+"""Task calibration from above: a scripted "push it home" policy, against the random policy's floor.
+
+For the tasks whose goal is one disc per object label (Gathering, Sorting), the scripted policy
+pushes the object farthest outside its goal disc along the discrete direction nearest to the
+disc's centre. ``--episodes`` envs (one batch) start from p(s0) and run one horizon; reported are
+the success rate, the episode length of the successes (median, mean, q90) and γ^length, the
+discounted return a greedy Q-learner has to resolve at the start states (γ of the paper's Table 2).
+ArtManip (a hinged chain into an S pose) has no such policy and is skipped.
+
+Usage:
+    python bench/scripted_policy.py [--episodes 1000] [--tasks gathering sorting] [--seed 0]
+
+Writes bench/results/scripted_policy.json next to this file, replacing only the rows of the tasks run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+import rtg
+from rtg.envs.dynamics import DIRECTIONS
+
+TASKS = ("gathering", "sorting")
+GAMMA = {"gathering": 0.8, "sorting": 0.9}  # Table 2
+
+
+def push_home(task, state: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` discrete actions: push the object farthest outside its goal disc towards the disc's centre."""
+    regions = {r.label: r for r in task.goal_regions()}
+    centre = state.new_tensor([regions[label].centre for label in task.labels])
+    radius = state.new_tensor([regions[label].radius for label in task.labels])
+    offset = centre - state[:, 1:, :2]
+    obj = (offset.norm(dim=-1) - radius).argmax(-1)
+    to_goal = offset[torch.arange(state.shape[0]), obj]
+    angle = torch.atan2(to_goal[:, 1], to_goal[:, 0]) % (2 * math.pi)
+    return obj * DIRECTIONS + torch.round(angle / (2 * math.pi / DIRECTIONS)).long() % DIRECTIONS
+
+
+def rollout(task: str, episodes: int, seed: int) -> dict:
+    env = rtg.make_env(task, num_envs=episodes, seed=seed)
+    td = env.reset()
+    alive = torch.ones(episodes, dtype=torch.bool)
+    length = torch.zeros(episodes)
+    t0 = time.perf_counter()
+    for _ in range(env.horizon):
+        td["action"] = push_home(env.task, td["state"])
+        nxt = env.step(td)["next"]
+        length += alive
+        alive &= ~nxt["done"][:, 0]
+        td = nxt
+        if not alive.any():
+            break
+    wall = time.perf_counter() - t0
+    success = ~alive | env.task.reward(td["state"])
+    done = length[success]
+    q = done.quantile(torch.tensor([0.5, 0.9])).tolist() if done.numel() else [math.nan, math.nan]
+    gamma = GAMMA[task]
+    return {"task": task, "episodes": episodes, "success_rate": success.double().mean().item(),
+            "length_median": q[0], "length_mean": done.mean().item(), "length_q90": q[1], "gamma": gamma,
+            "discounted_return_at_median_length": gamma ** q[0], "wall_s": wall}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    rows = []
+    print(f"{'task':>10} {'episodes':>8} {'success':>8} {'median len':>10} {'mean len':>9} {'q90 len':>8} "
+          f"{'γ^median':>9}")
+    for task in args.tasks:
+        r = rollout(task, args.episodes, args.seed)
+        rows.append(r)
+        print(f"{task:>10} {r['episodes']:>8} {r['success_rate']:>8.1%} {r['length_median']:>10.0f} "
+              f"{r['length_mean']:>9.1f} {r['length_q90']:>8.0f} {r['discounted_return_at_median_length']:>9.3f}",
+              flush=True)
+    out = Path(__file__).parent / "results" / "scripted_policy.json"
+    out.parent.mkdir(exist_ok=True)
+    kept = json.loads(out.read_text())["results"] if out.exists() else []
+    rows = [r for r in kept if r["task"] not in args.tasks] + rows
+    command = f"python bench/scripted_policy.py --episodes {args.episodes} --seed {args.seed} --tasks <task>"
+    out.write_text(json.dumps({"command": command, "machine": platform.processor() or platform.machine(),
+                               "results": rows}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
