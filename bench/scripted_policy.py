@@ -25,40 +25,29 @@ from pathlib import Path
 import torch
 
 import rtg
-from rtg.envs.dynamics import DIRECTIONS
+from rtg.algos import push_home
 
 TASKS = ("gathering", "sorting")
 GAMMA = {"gathering": 0.8, "sorting": 0.9}  # Table 2
-
-
-def push_home(task, state: torch.Tensor) -> torch.Tensor:
-    """``(B,)`` discrete actions: push the object farthest outside its goal disc towards the disc's centre."""
-    regions = {r.label: r for r in task.goal_regions()}
-    centre = state.new_tensor([regions[label].centre for label in task.labels])
-    radius = state.new_tensor([regions[label].radius for label in task.labels])
-    offset = centre - state[:, 1:, :2]
-    obj = (offset.norm(dim=-1) - radius).argmax(-1)
-    to_goal = offset[torch.arange(state.shape[0]), obj]
-    angle = torch.atan2(to_goal[:, 1], to_goal[:, 0]) % (2 * math.pi)
-    return obj * DIRECTIONS + torch.round(angle / (2 * math.pi / DIRECTIONS)).long() % DIRECTIONS
 
 
 def rollout(task: str, episodes: int, seed: int) -> dict:
     env = rtg.make_env(task, num_envs=episodes, seed=seed)
     td = env.reset()
     alive = torch.ones(episodes, dtype=torch.bool)
+    success = torch.zeros(episodes, dtype=torch.bool)
     length = torch.zeros(episodes)
     t0 = time.perf_counter()
     for _ in range(env.horizon):
         td["action"] = push_home(env.task, td["state"])
         nxt = env.step(td)["next"]
         length += alive
+        success |= alive & nxt["terminated"][:, 0]
         alive &= ~nxt["done"][:, 0]
         td = nxt
         if not alive.any():
             break
     wall = time.perf_counter() - t0
-    success = ~alive | env.task.reward(td["state"])
     done = length[success]
     q = done.quantile(torch.tensor([0.5, 0.9])).tolist() if done.numel() else [math.nan, math.nan]
     gamma = GAMMA[task]

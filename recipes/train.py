@@ -6,6 +6,8 @@
 half the episode resets start from RTG states; ``vanilla``: online data only; ``iher``: online
 data learning from the implicit-HER reward (success still measured with the true reward);
 ``random``: like ``rtg`` with as many random-policy transitions in place of the RTG data;
+``scripted``: like ``rtg`` with ``--dataset-transitions`` push-home demonstrations from p(s0) (30 %
+random actions) in place of the RTG data, an ablation that asks what data reaching the start states buys;
 ``rtg_dr``: ``rtg`` with domain-randomised initial states (train and evaluation, paper App. D);
 ``rcg`` and ``backplay``: start-state curricula (Brownian starts from the goal; an RTG chain);
 ``bc`` and ``cql``: offline on the RTG data, with the gradient steps an online run of
@@ -36,7 +38,8 @@ from tqdm import tqdm
 
 import rtg
 from rtg.algos import (LOSS_FUNCTIONS, METHODS, StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc,
-                       make_cql, make_dqn, make_td3, random_transitions, rcg_stages)
+                       make_cql, make_dqn, make_td3, random_transitions, rcg_stages,
+                       scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.search import generate_dataset, load_dataset, read_metadata
 from rtg.search.figures import chain
@@ -46,8 +49,8 @@ DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # Ap
 ALGOS = ("dqn", "ddqn", "td3")
 TD3_METHODS = ("vanilla", "iher", "random")  # the others need discrete RTG data or discrete Brownian pushes
 DATA_METHODS = ("rtg", "random", "rtg_dr", "backplay", "bc", "cql")  # read (or generate) the RTG dataset
-REPLAY_METHODS = ("rtg", "random", "rtg_dr", "bc", "cql")  # sample from an offline buffer
-RESET_POOL_METHODS = ("rtg", "random", "rtg_dr")  # start half the episodes from the offline states
+REPLAY_METHODS = ("rtg", "random", "rtg_dr", "bc", "cql", "scripted")  # sample from an offline buffer
+RESET_POOL_METHODS = ("rtg", "random", "rtg_dr", "scripted")  # start half the episodes from the offline states
 OFFLINE_METHODS = ("bc", "cql")  # never interact
 REPLAY_KEYS = ["observation", "state", "action", ("next", "observation"), ("next", "state"), ("next", "reward"),
                ("next", "done"), ("next", "terminated"), ("next", "truncated")]
@@ -82,7 +85,7 @@ class Config:
     curriculum_threshold: float = 0.5  # rcg / backplay: success rate that advances a stage
     curriculum_window: int = 100  # rcg / backplay: finished episodes that rate is taken over
     dataset: str = ""  # default data/<task>
-    dataset_transitions: int = 49_144  # generated when the dataset is missing
+    dataset_transitions: int = 49_144  # generated when the dataset is missing (scripted: always)
     eval_interval: int = 25_000
     eval_episodes: int = 100
     eval_seed: int = 12_345
@@ -138,6 +141,9 @@ def train(cfg: Config) -> Path:
     offline_fraction = 0.0
     offline = prioritized_buffer(1, seed=cfg.seed + 1, **per)  # never sampled at offline fraction 0
     dataset_id = None
+    if cfg.method == "scripted":
+        data = scripted_transitions(cfg.task, cfg.dataset_transitions, seed=cfg.seed)
+        dataset_id = {"scripted": cfg.dataset_transitions}
     if cfg.method in DATA_METHODS:
         path = Path(cfg.dataset or f"data/{cfg.task}")
         if not (path / "metadata.json").exists():

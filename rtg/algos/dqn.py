@@ -24,9 +24,10 @@ __all__ = ["LOSS_FUNCTIONS", "METHODS", "DQNAgent", "evaluate", "make_dqn", "q_n
 # rtg: the RTG dataset in the mixed replay and the reset pool; vanilla: online data only; iher: online
 # data with the implicit-HER reward; random: like rtg with random-policy transitions instead; rtg_dr:
 # rtg with domain-randomised initial states; rcg, backplay: start-state curricula (rtg.algos.curricula);
-# bc, cql: offline on the RTG data (rtg.algos.offline)
+# bc, cql: offline on the RTG data (rtg.algos.offline); scripted: like rtg with push-home demonstrations
+# from p(s0) instead (a data ablation: rtg.algos.scripted_transitions)
 LOSS_FUNCTIONS = ("l2", "smooth_l1")
-METHODS = ("rtg", "vanilla", "iher", "random", "rtg_dr", "rcg", "backplay", "bc", "cql")
+METHODS = ("rtg", "vanilla", "iher", "random", "rtg_dr", "rcg", "backplay", "bc", "cql", "scripted")
 
 
 @dataclass

@@ -14,10 +14,10 @@ from rtg.algos import evaluate, make_bc, make_cql, make_dqn
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _recipe():
-    spec = importlib.util.spec_from_file_location("train_recipe", ROOT / "recipes" / "train.py")
+def _recipe(name: str = "train"):
+    spec = importlib.util.spec_from_file_location(f"{name}_recipe", ROOT / "recipes" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
-    sys.modules["train_recipe"] = module
+    sys.modules[f"{name}_recipe"] = module
     spec.loader.exec_module(module)
     return module
 
@@ -75,6 +75,7 @@ def test_evaluate_counts_success_at_the_first_step():
 def _run(recipe, out, method, interactions, dataset=None, stop_after=0, algo="ddqn"):
     cfg = recipe.Config(method=method, algo=algo, interactions=interactions, eval_interval=400, learning_starts=200,
                         eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, out=str(out),
+                        dataset_transitions=64,
                         dataset=str(dataset or ""), stop_after=stop_after)
     return recipe.train(cfg)
 
@@ -101,3 +102,10 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     drop = ("time_sim_s", "time_sample_s", "time_grad_s")
     strip = lambda rows: [{k: v for k, v in r.items() if k not in drop} for r in rows]
     assert strip(resumed) == strip(full)
+    # the diagnosis reads the run's checkpoint and its dataset
+    _recipe("diagnose").main([str(run / "checkpoint.pt"), "--probe-states", "32"])
+    report = json.loads((run / "diagnosis.json").read_text())
+    assert 0.0 <= report["greedy"]["success_rate"] <= 1.0
+    assert sum(report["greedy"]["objects_inside_at_failure"]) == report["greedy"]["failures"]
+    assert all(0.0 <= v <= 1.0 for v in report["direction_probe"].values())
+    assert [r["depth"] for r in report["bellman"]] == [1]  # the tiny dataset is one reverse step deep

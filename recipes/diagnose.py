@@ -1,0 +1,133 @@
+"""What a trained Q network knows: where its greedy policy fails, whether its best push of each
+object points home, and how well it satisfies the Bellman equation on the RTG dataset.
+
+    python recipes/diagnose.py results/gathering/rtg-ddqn/seed1/checkpoint.pt
+
+For a checkpoint of ``recipes/train.py`` (DQN / DDQN, a task with one goal disc per object label):
+
+1. the greedy policy from the run's evaluation states: success rate, and for the failures how many
+   objects ended inside their disc and how far (summed over objects) they ended from it;
+2. the direction probe: for every object outside its disc, whether the push direction with the
+   highest Q points within 45° of the disc's centre (3 of the 8 directions do: chance is 37.5 %),
+   on p(s0) states and on states of the RTG dataset;
+3. the Bellman residual on the RTG dataset per reverse depth: mean Q(s, a) and the RMS of
+   Q(s, a) − (r + γ (1 − terminated) Q_target(s', argmax_a' Q(s', a'))), absolute and relative.
+
+Prints the three tables and writes ``diagnosis.json`` next to the checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+import rtg
+from rtg.algos import home_directions, make_dqn
+from rtg.search import load_dataset
+
+
+def q_values(agent, observation: torch.Tensor, target: bool = False) -> torch.Tensor:
+    """``(B, actions)`` Q values of the online (or target) network."""
+    td = TensorDict({"observation": observation}, [observation.shape[0]])
+    if not target:
+        return agent.qnet(td)["action_value"]
+    with agent.loss.target_value_network_params.to_module(agent.qnet):
+        return agent.qnet(td)["action_value"]
+
+
+def failures(env, agent, states: torch.Tensor) -> dict:
+    """Greedy episodes from ``states``: success, and where the failures left the objects."""
+    td = env.reset(TensorDict({"state": states}, [env.num_envs]), set_state=True)
+    final, alive = states.clone(), torch.ones(env.num_envs, dtype=torch.bool)
+    for _ in range(env.horizon):
+        td["action"] = q_values(agent, td["observation"]).argmax(-1)
+        nxt = env.step(td)["next"]
+        final[alive] = nxt["state"][alive]
+        alive &= ~nxt["done"][:, 0]
+        td = nxt
+        if not alive.any():
+            break
+    _, outside = home_directions(env.task, final)
+    failed = ~env.task.reward(final)
+    inside = (outside <= 0).sum(-1)[failed]
+    return {"success_rate": float(1 - failed.double().mean()), "failures": int(failed.sum()),
+            "objects_inside_at_failure": torch.bincount(inside, minlength=env.task.num_objects + 1).tolist(),
+            "summed_distance_outside_at_failure": float(outside.clamp_min(0).sum(-1)[failed].mean()) if failed.any()
+            else 0.0}
+
+
+def direction_probe(task, agent, states: torch.Tensor) -> float:
+    """Fraction of (state, object outside its disc) whose best-Q push points within 45° of home."""
+    q = q_values(agent, task.observation(states)).view(states.shape[0], task.num_objects, -1)
+    home, outside = home_directions(task, states)
+    off = (q.argmax(-1) - home).remainder(q.shape[-1])
+    near = (off <= 1) | (off >= q.shape[-1] - 1)
+    return float(near[outside > 0].double().mean())
+
+
+def bellman_residual(agent, data: TensorDict, gamma: float) -> list[dict]:
+    """Per reverse depth of the RTG data: mean Q(s, a) and the RMS Bellman residual (double-DQN target)."""
+    q = q_values(agent, data["observation"]).gather(-1, data["action"].view(-1, 1))[:, 0]
+    greedy = q_values(agent, data["next", "observation"]).argmax(-1, keepdim=True)
+    nxt = q_values(agent, data["next", "observation"], target=True).gather(-1, greedy)[:, 0]
+    target = data["next", "reward"][:, 0] + gamma * (~data["next", "terminated"][:, 0]) * nxt
+    residual = q - target
+    rows = []
+    for depth in data["depth"].unique().tolist():
+        m = data["depth"] == depth
+        rms = float(residual[m].pow(2).mean().sqrt())
+        rows.append({"depth": depth, "transitions": int(m.sum()), "mean_q": float(q[m].mean()), "rms_residual": rms,
+                     "relative_rms_residual": rms / max(float(q[m].abs().mean()), 1e-12)})
+    return rows
+
+
+@torch.no_grad()
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("--probe-states", type=int, default=1000, help="(default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="(default: %(default)s)")
+    args = parser.parse_args(argv)
+    ckpt = torch.load(args.checkpoint, weights_only=False)
+    cfg = ckpt["config"]
+    if cfg["algo"] not in ("dqn", "ddqn"):
+        parser.error(f"{args.checkpoint} is a {cfg['algo']} run; the diagnosis reads DQN / DDQN checkpoints")
+    task = cfg["task"]
+    gamma = cfg["gamma"] if cfg["gamma"] >= 0 else {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}[task]
+    extra = {"terminate_outside": cfg.get("terminate_outside", False)}
+    env = rtg.make_env(task, num_envs=cfg["eval_episodes"], seed=cfg["eval_seed"], **extra)
+    agent = make_dqn(env, gamma, num_cells=[int(h) for h in cfg["hidden"].split(",")])
+    agent.load_state_dict(ckpt["agent"])
+    gen = torch.Generator().manual_seed(cfg["eval_seed"])
+    report = {"checkpoint": str(args.checkpoint), "budget": ckpt.get("budget", ckpt["interactions"]),
+              "greedy": failures(env, agent, env.task.sample_initial_states(cfg["eval_episodes"], gen))}
+    print(f"greedy policy from {cfg['eval_episodes']} evaluation states: success {report['greedy']['success_rate']:.0%}; "
+          f"objects inside at failure (0..{env.task.num_objects}): {report['greedy']['objects_inside_at_failure']}; "
+          f"summed distance outside at failure {report['greedy']['summed_distance_outside_at_failure']:.1f}")
+    gen = torch.Generator().manual_seed(args.seed)
+    probe = {"p(s0)": direction_probe(env.task, agent, env.task.sample_initial_states(args.probe_states, gen))}
+    data = load_dataset(cfg["dataset"] or f"data/{task}", task)
+    rows = data[torch.randperm(data.batch_size[0], generator=gen)[:args.probe_states]]
+    probe["rtg dataset"] = direction_probe(env.task, agent, rows["state"])
+    report["direction_probe"] = probe
+    print("best-Q push within 45 deg of home (chance 37.5 %): "
+          + ", ".join(f"{k} {v:.1%}" for k, v in probe.items()))
+    report["bellman"] = bellman_residual(agent, data, gamma)
+    print(f"{'depth':>5} {'rows':>6} {'mean Q':>8} {'rms residual':>13} {'relative':>9}")
+    for r in report["bellman"]:
+        print(f"{r['depth']:>5} {r['transitions']:>6} {r['mean_q']:>8.4f} {r['rms_residual']:>13.4f} "
+              f"{r['relative_rms_residual']:>9.1%}")
+    out = args.checkpoint.parent / "diagnosis.json"
+    out.write_text(json.dumps(report, indent=2))
+    print(f"wrote {out}")
+    if math.isnan(probe["p(s0)"]):
+        raise SystemExit("no object outside its goal disc in the probe states")
+
+
+if __name__ == "__main__":
+    main()
