@@ -27,17 +27,19 @@ import torch
 from tensordict import TensorDict
 
 import rtg
-from rtg.algos import home_directions, make_dqn
+from rtg.algos import LogValueDQNLoss, home_directions, make_dqn
 from rtg.search import load_dataset
 
 
 def q_values(agent, observation: torch.Tensor, target: bool = False) -> torch.Tensor:
-    """``(B, actions)`` Q values of the online (or target) network."""
+    """``(B, actions)`` Q values of the online (or target) network (exp of the output of a log-value network)."""
     td = TensorDict({"observation": observation}, [observation.shape[0]])
-    if not target:
-        return agent.qnet(td)["action_value"]
-    with agent.loss.target_value_network_params.to_module(agent.qnet):
-        return agent.qnet(td)["action_value"]
+    if target:
+        with agent.loss.target_value_network_params.to_module(agent.qnet):
+            values = agent.qnet(td)["action_value"]
+    else:
+        values = agent.qnet(td)["action_value"]
+    return values.exp() if isinstance(agent.loss, LogValueDQNLoss) else values
 
 
 def failures(env, agent, states: torch.Tensor) -> dict:
@@ -101,14 +103,16 @@ def main(argv: list[str] | None = None) -> None:
     gamma = cfg["gamma"] if cfg["gamma"] >= 0 else {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}[task]
     extra = {"terminate_outside": cfg.get("terminate_outside", False)}
     env = rtg.make_env(task, num_envs=cfg["eval_episodes"], seed=cfg["eval_seed"], **extra)
-    agent = make_dqn(env, gamma, num_cells=[int(h) for h in cfg["hidden"].split(",")])
+    agent = make_dqn(env, gamma, num_cells=[int(h) for h in cfg["hidden"].split(",")],
+                     value_transform=cfg.get("value_transform", "none"))
     agent.load_state_dict(ckpt["agent"])
     gen = torch.Generator().manual_seed(cfg["eval_seed"])
     report = {"checkpoint": str(args.checkpoint), "budget": ckpt.get("budget", ckpt["interactions"]),
               "greedy": failures(env, agent, env.task.sample_initial_states(cfg["eval_episodes"], gen))}
-    print(f"greedy policy from {cfg['eval_episodes']} evaluation states: success {report['greedy']['success_rate']:.0%}; "
-          f"objects inside at failure (0..{env.task.num_objects}): {report['greedy']['objects_inside_at_failure']}; "
-          f"summed distance outside at failure {report['greedy']['summed_distance_outside_at_failure']:.1f}")
+    greedy = report["greedy"]
+    print(f"greedy policy from {cfg['eval_episodes']} evaluation states: success {greedy['success_rate']:.0%}; "
+          f"objects inside at failure (0..{env.task.num_objects}): {greedy['objects_inside_at_failure']}; "
+          f"summed distance outside at failure {greedy['summed_distance_outside_at_failure']:.1f}")
     gen = torch.Generator().manual_seed(args.seed)
     probe = {"p(s0)": direction_probe(env.task, agent, env.task.sample_initial_states(args.probe_states, gen))}
     data = load_dataset(cfg["dataset"] or f"data/{task}", task)

@@ -37,8 +37,8 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import (LOSS_FUNCTIONS, METHODS, StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc,
-                       make_cql, make_dqn, make_td3, random_transitions, rcg_stages,
+from rtg.algos import (LOSS_FUNCTIONS, METHODS, VALUE_TRANSFORMS, StartCurriculum, backplay_stages, demonstrations,
+                       evaluate, iher_rewards, make_bc, make_cql, make_dqn, make_td3, random_transitions, rcg_stages,
                        scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.search import generate_dataset, load_dataset, read_metadata
@@ -76,6 +76,7 @@ class Config:
     target_update_interval: int = 2_500  # gradient steps (10k interactions)
     loss: str = "l2"  # "l2" | "smooth_l1" (DQN / DDQN TD loss)
     max_grad_norm: float = 0.0  # > 0: clip the gradient norm (DQN / DDQN)
+    value_transform: str = "none"  # "none" | "log": DDQN learns log Q (rtg.algos.LogValueDQNLoss)
     priority_alpha: float = 0.6  # PER exponent of both replay sides (0: uniform sampling)
     priority_beta: float = 0.4  # PER importance-weight exponent
     offline_fraction: float = 0.5
@@ -105,10 +106,11 @@ def parse() -> Config:
             parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default, help="(default: %(default)s)")
     cfg = Config(**vars(parser.parse_args()))
     checks = [("task", cfg.task in rtg.TASKS, rtg.TASKS), ("algo", cfg.algo in ALGOS, ALGOS),
-              ("method", cfg.method in METHODS, METHODS), ("loss", cfg.loss in LOSS_FUNCTIONS, LOSS_FUNCTIONS)]
+              ("method", cfg.method in METHODS, METHODS), ("loss", cfg.loss in LOSS_FUNCTIONS, LOSS_FUNCTIONS),
+              ("value_transform", cfg.value_transform in VALUE_TRANSFORMS, VALUE_TRANSFORMS)]
     for name, ok, allowed in checks:
         if not ok:
-            parser.error(f"--{name} must be one of {allowed}, got {getattr(cfg, name)!r}")
+            parser.error(f"--{name.replace('_', '-')} must be one of {allowed}, got {getattr(cfg, name)!r}")
     if cfg.algo == "td3" and cfg.method not in TD3_METHODS:
         parser.error(f"--algo td3 runs --method {' / '.join(TD3_METHODS)}; {cfg.method!r} needs discrete pushes "
                      "(continuous reverse steps do not converge yet)")
@@ -176,7 +178,7 @@ def train(cfg: Config) -> Path:
         agent = make_dqn(env, gamma, cfg.lr, double=cfg.algo == "ddqn", num_cells=hidden, eps_init=cfg.eps_init,
                          eps_end=cfg.eps_end, eps_steps=int(cfg.eps_fraction * cfg.interactions),
                          target_update_interval=cfg.target_update_interval, loss_function=cfg.loss,
-                         max_grad_norm=cfg.max_grad_norm)
+                         max_grad_norm=cfg.max_grad_norm, value_transform=cfg.value_transform)
 
     # ---- resume
     ckpt_path = run / "checkpoint.pt"
@@ -188,7 +190,8 @@ def train(cfg: Config) -> Path:
     if ckpt_path.exists():
         ckpt = torch.load(ckpt_path, weights_only=False)
         # (options added since the checkpoint was written take their defaults)
-        if dataclasses.asdict(Config()) | ckpt["config"] | {"stop_after": 0} != dataclasses.asdict(cfg) | {"stop_after": 0}:
+        saved = dataclasses.asdict(Config()) | ckpt["config"] | {"stop_after": 0}
+        if saved != dataclasses.asdict(cfg) | {"stop_after": 0}:
             raise SystemExit(f"{ckpt_path} belongs to a run with other options; use another --out")
         if ckpt.get("dataset") != dataset_id:
             raise SystemExit(f"{ckpt_path} was trained on another dataset ({ckpt.get('dataset')}), not {dataset_id}; "

@@ -8,6 +8,7 @@ step. :func:`evaluate` runs the greedy policy from fixed initial states.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -16,10 +17,12 @@ from tensordict.nn import TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, ValueEstimators
+from torchrl.objectives.utils import distance_loss
 
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["LOSS_FUNCTIONS", "METHODS", "DQNAgent", "evaluate", "make_dqn", "q_network"]
+__all__ = ["LOSS_FUNCTIONS", "METHODS", "VALUE_TRANSFORMS", "DQNAgent", "LogValueDQNLoss", "evaluate", "make_dqn",
+           "q_network"]
 
 # rtg: the RTG dataset in the mixed replay and the reset pool; vanilla: online data only; iher: online
 # data with the implicit-HER reward; random: like rtg with random-policy transitions instead; rtg_dr:
@@ -27,6 +30,7 @@ __all__ = ["LOSS_FUNCTIONS", "METHODS", "DQNAgent", "evaluate", "make_dqn", "q_n
 # bc, cql: offline on the RTG data (rtg.algos.offline); scripted: like rtg with push-home demonstrations
 # from p(s0) instead (a data ablation: rtg.algos.scripted_transitions)
 LOSS_FUNCTIONS = ("l2", "smooth_l1")
+VALUE_TRANSFORMS = ("none", "log")
 METHODS = ("rtg", "vanilla", "iher", "random", "rtg_dr", "rcg", "backplay", "bc", "cql", "scripted")
 
 
@@ -82,9 +86,46 @@ class DQNAgent:
         self.target_update.counter = state["target_update"]
 
 
+class LogValueDQNLoss(DQNLoss):
+    """Double-DQN loss on ``u = log Q``: the transformed Bellman operator (Pohlen et al., 2018) with h = log.
+
+    The network outputs ``u(s, a)``; its target is ``log(r + γ (1 − terminated) exp(u_target(s',
+    argmax_a' u(s', a'))))``, floored at ``log_floor``. Greedy actions are unchanged (log is
+    monotone). Under a sparse 0/1 reward, ``Q* = γ^k`` with k the pushes to go, so ``u* = k log γ``:
+    a fit error in u is a *relative* error in Q, the same at the start states as next to the goal,
+    and a wasted push costs ``log γ`` everywhere instead of a gap that shrinks with γ^k.
+    Writes ``td_error`` as δ² (in u), like :class:`~torchrl.objectives.DQNLoss`.
+    """
+
+    def __init__(self, value_network: QValueActor, gamma: float, log_floor: float, loss_function: str = "l2"):
+        super().__init__(value_network, loss_function=loss_function, delay_value=True, double_dqn=True)
+        self.gamma, self.log_floor = float(gamma), float(log_floor)
+
+    def forward(self, tensordict: TensorDict) -> TensorDict:
+        with self.value_network_params.to_module(self.value_network):
+            u_all = self.value_network(tensordict.select("observation").clone(False))["action_value"]
+        u = u_all.gather(-1, tensordict["action"].reshape(-1, 1))[:, 0]
+        with torch.no_grad():
+            nxt = tensordict.select(("next", "observation"))["next"]
+            with self.value_network_params.data.to_module(self.value_network):
+                greedy = self.value_network(nxt.clone(False))["action_value"].argmax(-1, keepdim=True)
+            with self.target_value_network_params.to_module(self.value_network):
+                u_next = self.value_network(nxt.clone(False))["action_value"].gather(-1, greedy)[:, 0]
+            reward = tensordict["next", "reward"].reshape(-1)
+            alive = ~tensordict["next", "terminated"].reshape(-1)
+            q_target = reward + self.gamma * alive * u_next.exp()
+            target = q_target.clamp_min(math.exp(self.log_floor)).log()
+        tensordict.set("td_error", (u - target).detach().pow(2)[:, None])
+        loss = distance_loss(u, target, self.loss_function)
+        weights = tensordict.get("priority_weight", None)
+        loss = (loss * weights.reshape(-1)).mean() if weights is not None else loss.mean()
+        return TensorDict(loss=loss)
+
+
 def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, num_cells=(512, 512, 128),
              eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 35_000,
-             target_update_interval: int = 2_500, loss_function: str = "l2", max_grad_norm: float = 0.0) -> DQNAgent:
+             target_update_interval: int = 2_500, loss_function: str = "l2", max_grad_norm: float = 0.0,
+             value_transform: str = "none") -> DQNAgent:
     """A DQN (``double=False``) or Double DQN agent for a discrete-action env.
 
     Args:
@@ -96,6 +137,9 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
         target_update_interval: gradient steps between hard target-network updates.
         loss_function: ``"l2"`` or ``"smooth_l1"`` (Huber) on the TD error.
         max_grad_norm: > 0 clips the gradient's global norm (0: no clipping).
+        value_transform: ``"none"`` (TorchRL's ``DQNLoss``) or ``"log"`` (:class:`LogValueDQNLoss`,
+            Double DQN on log Q, floored at the value of a success one horizon away, where its
+            output starts).
 
     Example:
         >>> import rtg
@@ -110,9 +154,19 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
         raise ValueError(f"loss_function must be one of {LOSS_FUNCTIONS}, got {loss_function!r}")
     if not max_grad_norm >= 0:
         raise ValueError(f"max_grad_norm must be >= 0, got {max_grad_norm}")
+    if value_transform not in VALUE_TRANSFORMS:
+        raise ValueError(f"value_transform must be one of {VALUE_TRANSFORMS}, got {value_transform!r}")
+    if value_transform == "log" and not (double and gamma > 0):
+        raise ValueError("value_transform='log' needs double=True and gamma > 0")
     qnet = q_network(env, num_cells)
-    loss = DQNLoss(qnet, loss_function=loss_function, delay_value=True, double_dqn=double)
-    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    if value_transform == "log":
+        floor = env.horizon * math.log(gamma)
+        with torch.no_grad():  # start pessimistic, as Q = 0 does: values rise from the reward, one push per backup
+            [m for m in qnet.modules() if isinstance(m, torch.nn.Linear)][-1].bias.fill_(floor)
+        loss = LogValueDQNLoss(qnet, gamma, log_floor=floor, loss_function=loss_function)
+    else:
+        loss = DQNLoss(qnet, loss_function=loss_function, delay_value=True, double_dqn=double)
+        loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     target = HardUpdate(loss, value_network_update_interval=target_update_interval)
     return DQNAgent.assemble(env, qnet, loss, target, lr, eps_init, eps_end, eps_steps, max_grad_norm)
 

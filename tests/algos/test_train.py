@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -33,6 +34,8 @@ def test_each_loss_decreases_on_a_fixed_batch():
               "ddqn": lambda: make_dqn(env, 0.8, 1e-3, double=True, num_cells=(64,), target_update_interval=10_000),
               "ddqn-huber-clipped": lambda: make_dqn(env, 0.8, 1e-3, num_cells=(64,), target_update_interval=10_000,
                                                      loss_function="smooth_l1", max_grad_norm=1.0),
+              "ddqn-log-value": lambda: make_dqn(env, 0.8, 1e-3, num_cells=(64,), target_update_interval=10_000,
+                                                 value_transform="log"),
               "cql": lambda: make_cql(env, 0.8, 1e-3, num_cells=(64,), target_update_interval=10_000),
               "bc": lambda: make_bc(env, 1e-3, num_cells=(64,))}
     for name, make in makers.items():
@@ -62,6 +65,30 @@ def test_gradient_clipping_bounds_the_norm_and_bad_options_are_named():
             assert next(iter(bad)) in str(e)
         else:
             raise AssertionError(f"{bad} was accepted")
+
+
+def test_log_value_target_is_the_transformed_bellman_target():
+    env = rtg.make_env("gathering", num_envs=32, seed=0)
+    td = env.reset()
+    td["action"] = torch.randint(env.num_actions, (32,), generator=torch.Generator().manual_seed(2))
+    batch = env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
+                                ("next", "done"), ("next", "terminated"))
+    batch["next", "reward"][:4], batch["next", "terminated"][:4] = 1.0, True
+    agent = make_dqn(env, 0.8, num_cells=(32,), value_transform="log")
+    with torch.no_grad():  # make the target network differ from the online one
+        for p in agent.loss.target_value_network_params.values(True, True):
+            p.add_(0.01 * torch.randn_like(p))
+    loss = agent.loss
+    with torch.no_grad():
+        u = agent.qnet(batch.select("observation").clone())["action_value"].gather(-1, batch["action"][:, None])[:, 0]
+        greedy = agent.qnet(batch["next"].select("observation").clone())["action_value"].argmax(-1, keepdim=True)
+        with loss.target_value_network_params.to_module(agent.qnet):
+            u_next = agent.qnet(batch["next"].select("observation").clone())["action_value"].gather(-1, greedy)[:, 0]
+    expected = torch.where(batch["next", "terminated"][:, 0], torch.zeros(32),
+                           torch.log(torch.tensor(0.8)) + u_next).clamp_min(env.horizon * math.log(0.8))
+    out = batch.clone()
+    loss(out)
+    assert torch.allclose(out["td_error"][:, 0], (u - expected).pow(2), rtol=1e-5, atol=1e-7)
 
 
 def test_evaluate_counts_success_at_the_first_step():
