@@ -90,16 +90,19 @@ class LogValueDQNLoss(DQNLoss):
     """Double-DQN loss on ``u = log Q``: the transformed Bellman operator (Pohlen et al., 2018) with h = log.
 
     The network outputs ``u(s, a)``; its target is ``log(r + γ (1 − terminated) exp(u_target(s',
-    argmax_a' u(s', a'))))``, floored at ``log_floor``. Greedy actions are unchanged (log is
-    monotone). Under a sparse 0/1 reward, ``Q* = γ^k`` with k the pushes to go, so ``u* = k log γ``:
+    argmax_a' u(s', a'))))``, kept within ``[log_floor, log_ceiling]`` (the ceiling: log of the
+    largest return, 0 for a 0/1 success reward; without it the max over noisy values near the goal
+    compounds into Q > 1, measured as mean Q 1.4 two pushes from the goal at 100k interactions).
+    Greedy actions are unchanged (log is monotone). Under a sparse 0/1 reward, ``Q* = γ^k`` with k the pushes to go, so ``u* = k log γ``:
     a fit error in u is a *relative* error in Q, the same at the start states as next to the goal,
     and a wasted push costs ``log γ`` everywhere instead of a gap that shrinks with γ^k.
     Writes ``td_error`` as δ² (in u), like :class:`~torchrl.objectives.DQNLoss`.
     """
 
-    def __init__(self, value_network: QValueActor, gamma: float, log_floor: float, loss_function: str = "l2"):
+    def __init__(self, value_network: QValueActor, gamma: float, log_floor: float, log_ceiling: float = 0.0,
+                 loss_function: str = "l2"):
         super().__init__(value_network, loss_function=loss_function, delay_value=True, double_dqn=True)
-        self.gamma, self.log_floor = float(gamma), float(log_floor)
+        self.gamma, self.log_floor, self.log_ceiling = float(gamma), float(log_floor), float(log_ceiling)
 
     def forward(self, tensordict: TensorDict) -> TensorDict:
         with self.value_network_params.to_module(self.value_network):
@@ -114,7 +117,7 @@ class LogValueDQNLoss(DQNLoss):
             reward = tensordict["next", "reward"].reshape(-1)
             alive = ~tensordict["next", "terminated"].reshape(-1)
             q_target = reward + self.gamma * alive * u_next.exp()
-            target = q_target.clamp_min(math.exp(self.log_floor)).log()
+            target = q_target.clamp_min(math.exp(self.log_floor)).log().clamp_max(self.log_ceiling)
         tensordict.set("td_error", (u - target).detach().pow(2)[:, None])
         loss = distance_loss(u, target, self.loss_function)
         weights = tensordict.get("priority_weight", None)

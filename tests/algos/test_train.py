@@ -75,9 +75,10 @@ def test_log_value_target_is_the_transformed_bellman_target():
                                 ("next", "done"), ("next", "terminated"))
     batch["next", "reward"][:4], batch["next", "terminated"][:4] = 1.0, True
     agent = make_dqn(env, 0.8, num_cells=(32,), value_transform="log")
-    with torch.no_grad():  # make the target network differ from the online one
+    with torch.no_grad():  # make the target network differ from the online one, some values above the ceiling
         for p in agent.loss.target_value_network_params.values(True, True):
             p.add_(0.01 * torch.randn_like(p))
+        list(agent.loss.target_value_network_params.values(True, True))[-1].add_(12.8)  # the output bias
     loss = agent.loss
     with torch.no_grad():
         u = agent.qnet(batch.select("observation").clone())["action_value"].gather(-1, batch["action"][:, None])[:, 0]
@@ -85,7 +86,9 @@ def test_log_value_target_is_the_transformed_bellman_target():
         with loss.target_value_network_params.to_module(agent.qnet):
             u_next = agent.qnet(batch["next"].select("observation").clone())["action_value"].gather(-1, greedy)[:, 0]
     expected = torch.where(batch["next", "terminated"][:, 0], torch.zeros(32),
-                           torch.log(torch.tensor(0.8)) + u_next).clamp_min(env.horizon * math.log(0.8))
+                           torch.log(torch.tensor(0.8)) + u_next)
+    assert (expected > 0).any() and (expected < 0).any()  # some targets above the ceiling (Q = 1), some below
+    expected = expected.clamp(env.horizon * math.log(0.8), 0.0)
     out = batch.clone()
     loss(out)
     assert torch.allclose(out["td_error"][:, 0], (u - expected).pow(2), rtol=1e-5, atol=1e-7)
