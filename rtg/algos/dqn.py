@@ -93,10 +93,22 @@ class LogValueDQNLoss(DQNLoss):
     argmax_a' u(s', a'))))``, kept within ``[log_floor, log_ceiling]`` (the ceiling: log of the
     largest return, 0 for a 0/1 success reward; without it the max over noisy values near the goal
     compounds into Q > 1, measured as mean Q 1.4 two pushes from the goal at 100k interactions).
-    Greedy actions are unchanged (log is monotone). Under a sparse 0/1 reward, ``Q* = γ^k`` with k the pushes to go, so ``u* = k log γ``:
-    a fit error in u is a *relative* error in Q, the same at the start states as next to the goal,
-    and a wasted push costs ``log γ`` everywhere instead of a gap that shrinks with γ^k.
-    Writes ``td_error`` as δ² (in u), like :class:`~torchrl.objectives.DQNLoss`.
+    Greedy actions are unchanged (log is monotone). Under a sparse 0/1 reward, ``Q* = γ^k`` with k
+    the pushes to go, so ``u* = k log γ``: a fit error in u is a *relative* error in Q, the same at
+    the start states as next to the goal, and a wasted push costs ``log γ`` everywhere instead of a
+    gap that shrinks with γ^k. Writes ``td_error`` as δ² (in u), like
+    :class:`~torchrl.objectives.DQNLoss`. :func:`make_dqn` builds it with ``value_transform="log"``.
+
+    Example:
+        >>> import torch, rtg
+        >>> env = rtg.make_env("gathering", num_envs=4, seed=0)
+        >>> agent = make_dqn(env, gamma=0.8, num_cells=(16,), value_transform="log")
+        >>> td = env.reset()
+        >>> td["action"] = torch.zeros(4, dtype=torch.long)
+        >>> batch = env.step(td)
+        >>> loss = agent.loss(batch)["loss"]        # writes batch["td_error"]
+        >>> bool(loss >= 0), batch["td_error"].shape
+        (True, torch.Size([4, 1]))
     """
 
     def __init__(self, value_network: QValueActor, gamma: float, log_floor: float, log_ceiling: float = 0.0,
