@@ -14,15 +14,13 @@ Writes bench/results/random_policy.json next to this file, replacing only the ro
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import platform
 import time
-from pathlib import Path
 
 import torch
 
 import rtg
+from task_results import write_task_rows
 
 
 def rollout(task: str, episodes: int, seed: int) -> dict:
@@ -68,14 +66,8 @@ def main() -> None:
         rows.append(r)
         print(f"{task:>10} {r['episodes']:>8} {r['success_rate']:>8.2%} {r['success_rate_95_upper']:>7.2%} "
               f"{r['iher_success_rate']:>7.2%} {r['bad_states']:>4} {r['ms_per_env_step']:>8.2f}", flush=True)
-    out = Path(__file__).parent / "results" / "random_policy.json"
-    out.parent.mkdir(exist_ok=True)
-    kept = json.loads(out.read_text())["results"] if out.exists() else []
-    rows = [r for r in kept if r["task"] not in args.tasks] + rows
     command = f"python bench/random_policy.py --episodes {args.episodes} --seed {args.seed} --tasks <task>"
-    out.write_text(json.dumps({"command": command, "machine": platform.processor() or platform.machine(),
-                               "torch_threads": torch.get_num_threads(), "results": rows}, indent=2))
-    print(f"wrote {out}")
+    write_task_rows("random_policy", rows, command, torch_threads=torch.get_num_threads())
 
 
 if __name__ == "__main__":

@@ -16,16 +16,14 @@ Writes bench/results/scripted_policy.json next to this file, replacing only the 
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import platform
 import time
-from pathlib import Path
 
 import torch
 
 import rtg
 from rtg.algos import push_home
+from task_results import write_task_rows
 
 TASKS = ("gathering", "sorting")
 GAMMA = {"gathering": 0.8, "sorting": 0.9}  # Table 2
@@ -73,14 +71,8 @@ def main() -> None:
         print(f"{task:>10} {r['episodes']:>8} {r['success_rate']:>8.1%} {r['length_median']:>10.0f} "
               f"{r['length_mean']:>9.1f} {r['length_q90']:>8.0f} {r['discounted_return_at_median_length']:>9.3f}",
               flush=True)
-    out = Path(__file__).parent / "results" / "scripted_policy.json"
-    out.parent.mkdir(exist_ok=True)
-    kept = json.loads(out.read_text())["results"] if out.exists() else []
-    rows = [r for r in kept if r["task"] not in args.tasks] + rows
     command = f"python bench/scripted_policy.py --episodes {args.episodes} --seed {args.seed} --tasks <task>"
-    out.write_text(json.dumps({"command": command, "machine": platform.processor() or platform.machine(),
-                               "results": rows}, indent=2))
-    print(f"wrote {out}")
+    write_task_rows("scripted_policy", rows, command)
 
 
 if __name__ == "__main__":

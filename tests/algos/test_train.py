@@ -23,12 +23,17 @@ def _recipe(name: str = "train"):
     return module
 
 
-def test_each_loss_decreases_on_a_fixed_batch():
-    env = rtg.make_env("gathering", num_envs=64, seed=0)
+def _one_step_batch(n: int, action: torch.Tensor):
+    """A Gathering env of ``n`` envs and the replay-layout batch of one push ``action`` from its reset."""
+    env = rtg.make_env("gathering", num_envs=n, seed=0)
     td = env.reset()
-    td["action"] = torch.randint(env.num_actions, (64,), generator=torch.Generator().manual_seed(0))
-    batch = env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
-                                ("next", "done"), ("next", "terminated"))
+    td["action"] = action
+    return env, env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
+                                    ("next", "done"), ("next", "terminated"))
+
+
+def test_each_loss_decreases_on_a_fixed_batch():
+    env, batch = _one_step_batch(64, torch.randint(48, (64,), generator=torch.Generator().manual_seed(0)))
     batch["next", "reward"][:8] = 1.0  # some signal to fit
     makers = {"dqn": lambda: make_dqn(env, 0.8, 1e-3, double=False, num_cells=(64,), target_update_interval=10_000),
               "ddqn": lambda: make_dqn(env, 0.8, 1e-3, double=True, num_cells=(64,), target_update_interval=10_000),
@@ -48,11 +53,7 @@ def test_each_loss_decreases_on_a_fixed_batch():
 
 
 def test_gradient_clipping_bounds_the_norm_and_bad_options_are_named():
-    env = rtg.make_env("gathering", num_envs=16, seed=0)
-    td = env.reset()
-    td["action"] = torch.zeros(16, dtype=torch.long)
-    batch = env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
-                                ("next", "done"), ("next", "terminated"))
+    env, batch = _one_step_batch(16, torch.zeros(16, dtype=torch.long))
     batch["next", "reward"][:] = 100.0  # a large TD error, so the raw gradient is far above the bound
     agent = make_dqn(env, 0.8, num_cells=(32,), max_grad_norm=0.5)
     agent.update(batch.clone())
@@ -68,11 +69,7 @@ def test_gradient_clipping_bounds_the_norm_and_bad_options_are_named():
 
 
 def test_log_value_target_is_the_transformed_bellman_target():
-    env = rtg.make_env("gathering", num_envs=32, seed=0)
-    td = env.reset()
-    td["action"] = torch.randint(env.num_actions, (32,), generator=torch.Generator().manual_seed(2))
-    batch = env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
-                                ("next", "done"), ("next", "terminated"))
+    env, batch = _one_step_batch(32, torch.randint(48, (32,), generator=torch.Generator().manual_seed(2)))
     batch["next", "reward"][:4], batch["next", "terminated"][:4] = 1.0, True
     agent = make_dqn(env, 0.8, num_cells=(32,), value_transform="log")
     with torch.no_grad():  # make the target network differ from the online one, some values above the ceiling
