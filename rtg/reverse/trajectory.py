@@ -196,8 +196,5 @@ class PushTrajectory:
     def _start_and_jacobian(self, p0: torch.Tensor, idx: torch.Tensor, jacobians: bool):
         if not jacobians or self.start is not None:
             return self.action_start(p0, idx), p0.new_zeros(p0.shape[0], 2, 3 * self.bodies)
-        x = p0.detach().clone().requires_grad_(True)
-        with torch.enable_grad():
-            start = self.action_start(x, idx)
-            rows = [torch.autograd.grad(start[:, r].sum(), x, retain_graph=r == 0)[0] for r in range(2)]
-        return start.detach(), torch.stack(rows, 1).flatten(-2)
+        state = torch.cat([p0, torch.zeros_like(p0)], -1)
+        return pusher_start(self.sim, state, self.body[idx], self.direction[idx], jacobian=True)

@@ -96,16 +96,25 @@ def push(
 
 
 def pusher_start(
-    sim: Simulator, state: torch.Tensor, body: torch.Tensor, direction: torch.Tensor, clearance: float | None = None
-) -> torch.Tensor:
+    sim: Simulator, state: torch.Tensor, body: torch.Tensor, direction: torch.Tensor, clearance: float | None = None,
+    jacobian: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """The α rule: ``x_body + α d`` with α the largest negative value at which the pusher is clear.
 
     Exact: for each other body the α at which the (translated) pusher comes within ``clearance``
     is an interval, found by the separating-axis theorem on both polygons' edge normals; starting at
     α = 0 we step to the lower end of any interval that contains α until none does.
 
+    With ``jacobian``, also the derivative of the start with respect to the poses, in closed form:
+    α is the end of one interval, set by one separating axis n, one extreme vertex c of a body k
+    and one extreme pusher vertex p (the envelope theorem covers the min / max over vertices):
+    ``α = ((c − p − x_body)·n ± clearance) / (d·n)``. Translating body k moves it by ``n / (d·n)``,
+    the pushed body by ``−n / (d·n)``; turning body k moves c and, when n is one of its own edge
+    normals, n as well.
+
     Returns:
-        ``(..., 2)`` pusher start positions (pusher orientation 0).
+        ``(..., 2)`` pusher start positions (pusher orientation 0); with ``jacobian``, also
+        ``(..., 2, 3 N)``: their derivative with respect to the poses ``state[..., :, :3]`` (flattened).
 
     Example:
         >>> import torch
@@ -114,6 +123,9 @@ def pusher_start(
         >>> s = torch.zeros(2, 6, dtype=torch.float64)
         >>> pusher_start(sim, s, torch.tensor(1), torch.tensor([1.0, 0.0])).tolist()  # -(0.5 + 0.25 + d̂)
         [-0.77, 0.0]
+        >>> start, d_start = pusher_start(sim, s, torch.tensor(1), torch.tensor([1.0, 0.0]), jacobian=True)
+        >>> d_start[0, 3:6].tolist()  # moving the box moves the start with it, along x
+        [1.0, 0.0, 0.0]
     """
     clearance = sim.params.contact_distance if clearance is None else float(clearance)
     lead = state.shape[:-2]
@@ -121,7 +133,8 @@ def pusher_start(
     s = state.reshape(-1, sim.num_bodies, 6).to(sim.device, sim.dtype)
     d = direction.reshape(-1, 2).to(sim.device, sim.dtype)
     b = body.reshape(-1).to(sim.device)
-    origin = s[torch.arange(s.shape[0]), b, :2]  # (B, 2)
+    rows = torch.arange(s.shape[0], device=s.device)
+    origin = s[rows, b, :2]  # (B, 2)
     pusher = st.vertices[0][st.vertex_mask[0]]  # (Vp, 2), orientation 0
     others = transform_points(st.vertices[1:], s[:, 1:, :3])  # (B, K, V, 2)
     mask = st.vertex_mask[1:]  # (K, V)
@@ -131,25 +144,52 @@ def pusher_start(
     proj_o = torch.einsum("bkvd,bkad->bkav", others, axes)
     big = torch.finfo(s.dtype).max
     m = mask[None, :, None, :]
-    o_min = torch.where(m, proj_o, big).amin(-1) - clearance
-    o_max = torch.where(m, proj_o, -big).amax(-1) + clearance
+    o_low, o_high = torch.where(m, proj_o, big), torch.where(m, proj_o, -big)
+    o_min, o_max, p_max, p_min = o_low.amin(-1), o_high.amax(-1), proj_p.amax(-1), proj_p.amin(-1)
     base = torch.einsum("bd,bkad->bka", origin, axes)
     dn = torch.einsum("bd,bkad->bka", d, axes)
-    lo_num, hi_num = o_min - proj_p.amax(-1) - base, o_max - proj_p.amin(-1) - base
+    lo_num, hi_num = o_min - clearance - p_max - base, o_max + clearance - p_min - base
     safe = torch.where(dn.abs() > 1e-12, dn, torch.ones_like(dn))
     a1, a2 = lo_num / safe, hi_num / safe
     parallel_overlap = (lo_num < 0) & (hi_num > 0)
     inf = torch.full_like(a1, torch.inf)
     lo = torch.where(dn.abs() > 1e-12, torch.minimum(a1, a2), torch.where(parallel_overlap, -inf, inf))
     hi = torch.where(dn.abs() > 1e-12, torch.maximum(a1, a2), torch.where(parallel_overlap, inf, -inf))
-    lo, hi = lo.amax(-1), hi.amin(-1)  # (B, K): α interval where the pusher is within clearance
+    lo_by_axis, (lo, hi) = lo, (lo.amax(-1), hi.amin(-1))  # (B, K): α interval where the pusher is within clearance
     alpha = torch.zeros(s.shape[0], dtype=s.dtype, device=s.device)
     for _ in range(lo.shape[1] + 1):
         inside = (lo < alpha[:, None]) & (alpha[:, None] < hi)
         if not inside.any():
             break
         alpha = torch.where(inside.any(-1), torch.where(inside, lo, torch.inf).amin(-1), alpha)
-    return (origin + alpha[:, None] * d).reshape(*lead, 2)
+    start = origin + alpha[:, None] * d
+    if not jacobian:
+        return start.reshape(*lead, 2)
+
+    # the interval end α sits on: body k, axis a, and on that axis the extreme vertices of k and the pusher
+    moved = alpha != 0
+    k = torch.where(moved, (lo - alpha[:, None]).abs().argmin(-1), 0)
+    a = lo_by_axis[rows, k].argmax(-1)
+    n, dn_ = axes[rows, k, a], dn[rows, k, a]
+    dn_ = torch.where(moved, dn_, 1.0)  # (the rows left at α = 0 have no binding axis: their dα is 0)
+    low_end = dn_ > 0  # α = a1: the body's lowest projection against the pusher's highest
+    v = torch.where(low_end, o_low[rows, k, a].argmin(-1), o_high[rows, k, a].argmax(-1))
+    c = others[rows, k, v]
+    p = pusher[torch.where(low_end, proj_p[rows, k, a].argmax(-1), proj_p[rows, k, a].argmin(-1))]
+    x_k = s[rows, k + 1, :2]
+    turn = lambda u: torch.stack([-u[..., 1], u[..., 0]], -1)  # noqa: E731  (d/dθ of a rotated vector)
+    own_axis = (a >= pusher_axes.shape[0]).to(s.dtype)  # n is an edge normal of body k: it turns with it
+    d_alpha_dtheta = ((turn(c - x_k) * n).sum(-1)
+                      + own_axis * (((c - p - origin) * turn(n)).sum(-1) - alpha * (d * turn(n)).sum(-1))) / dn_
+    d_alpha = s.new_zeros(s.shape[0], sim.num_bodies, 3)
+    weight = moved.to(s.dtype)[:, None] / dn_[:, None]
+    d_alpha[rows, k + 1, :2] += n * weight
+    d_alpha[rows, b, :2] -= n * weight
+    d_alpha[rows, k + 1, 2] += d_alpha_dtheta * moved.to(s.dtype)
+    d_start = d[:, :, None] * d_alpha.flatten(1)[:, None, :]
+    d_start[rows, 0, 3 * b] += 1.0  # start = x_body + α d
+    d_start[rows, 1, 3 * b + 1] += 1.0
+    return start.reshape(*lead, 2), d_start.reshape(*lead, 2, 3 * sim.num_bodies)
 
 
 def tracking_control(sim: Simulator, state: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

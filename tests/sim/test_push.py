@@ -57,6 +57,33 @@ def test_placement_is_the_largest_negative_alpha_with_clearance():
         assert blocked(a).all()
 
 
+def test_start_jacobian_matches_central_differences_in_crowded_scenes():
+    sim = Simulator(mixed_scene())
+    gen = torch.Generator().manual_seed(1)
+    s = random_placements(sim, 64, gen, half_width=2.4)
+    s[..., 2] = torch.rand(s.shape[:-1], generator=gen, dtype=f64) * 2 * math.pi  # turned bodies: axes move too
+    body = torch.randint(1, 7, (64,), generator=gen)
+    angle = torch.randint(0, 8, (64,), generator=gen).to(f64) * math.pi / 4
+    d = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    start, jac = pusher_start(sim, s, body, d, jacobian=True)
+    assert torch.equal(start, pusher_start(sim, s, body, d))
+    eps, fd = 1e-6, torch.zeros_like(jac)
+    for i in range(3 * sim.num_bodies):
+        step = torch.zeros(64, 3 * sim.num_bodies, dtype=f64)
+        step[:, i] = eps
+        shifted = [s.clone() for _ in range(2)]
+        shifted[0][..., :3] += step.view(64, -1, 3)
+        shifted[1][..., :3] -= step.view(64, -1, 3)
+        fd[..., i] = (pusher_start(sim, shifted[0], body, d) - pusher_start(sim, shifted[1], body, d)) / (2 * eps)
+    err = (jac - fd).abs().amax((-1, -2))
+    # (a row whose binding vertex, axis or body switches within ±eps has a kink: allow one in 64)
+    assert (err < 1e-6).sum() >= 63 and err.median() < 1e-8
+    depends = (jac.view(64, 2, -1, 3) != 0).any(1)  # (row, body, x / y / θ)
+    blocker = depends.any(-1) & (torch.arange(sim.num_bodies) != body[:, None])
+    turning = depends[torch.arange(64), body, 2]
+    assert blocker.any(-1).sum() >= 5 and turning.sum() >= 32  # (10 and 54 rows at this seed)
+
+
 def test_invalid_start_leaves_state_unchanged():
     sim = Simulator(Scene(mixed_scene().bodies[:2]))
     s = torch.zeros(2, 2, 6, dtype=f64)
