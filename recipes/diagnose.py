@@ -5,8 +5,10 @@ object points home, and how well it satisfies the Bellman equation on the RTG da
 
 For a checkpoint of ``recipes/train.py`` (DQN / DDQN, a task with one goal disc per object label):
 
-1. the greedy policy from the run's evaluation states: success rate, and for the failures how many
-   objects ended inside their disc and how far (summed over objects) they ended from it;
+1. the greedy policy from the run's evaluation states: success rate, the value it predicts for the
+   start states (max_a Q(s0, a)) against the discounted return it then realises (γ^(pushes − 1) on
+   success, else 0: over- or under-estimation where the policy starts), and for the failures how
+   many objects ended inside their disc and how far (summed over objects) they ended from it;
 2. the direction probe: for every object outside its disc, whether the push direction with the
    highest Q points within 45° of the disc's centre (3 of the 8 directions do: chance is 37.5 %),
    on p(s0) states and on states of the RTG dataset;
@@ -42,14 +44,18 @@ def q_values(agent, observation: torch.Tensor, target: bool = False) -> torch.Te
     return values.exp() if isinstance(agent.loss, LogValueDQNLoss) else values
 
 
-def failures(env, agent, states: torch.Tensor) -> dict:
-    """Greedy episodes from ``states``: success, and where the failures left the objects."""
+def failures(env, agent, states: torch.Tensor, gamma: float) -> dict:
+    """Greedy episodes from ``states``: success, predicted and realised start values, and where the
+    failures left the objects."""
     td = env.reset(TensorDict({"state": states}, [env.num_envs]), set_state=True)
+    predicted = q_values(agent, td["observation"]).amax(-1)
     final, alive = states.clone(), torch.ones(env.num_envs, dtype=torch.bool)
-    for _ in range(env.horizon):
+    realised = torch.zeros(env.num_envs)
+    for k in range(env.horizon):
         td["action"] = q_values(agent, td["observation"]).argmax(-1)
         nxt = env.step(td)["next"]
         final[alive] = nxt["state"][alive]
+        realised += alive * nxt["reward"][:, 0] * gamma ** k
         alive &= ~nxt["done"][:, 0]
         td = nxt
         if not alive.any():
@@ -57,7 +63,8 @@ def failures(env, agent, states: torch.Tensor) -> dict:
     _, outside = home_directions(env.task, final)
     failed = ~env.task.reward(final)
     inside = (outside <= 0).sum(-1)[failed]
-    return {"success_rate": float(1 - failed.double().mean()), "failures": int(failed.sum()),
+    return {"success_rate": float(1 - failed.double().mean()), "predicted_start_value": float(predicted.mean()),
+            "realised_start_return": float(realised.mean()), "failures": int(failed.sum()),
             "objects_inside_at_failure": torch.bincount(inside, minlength=env.task.num_objects + 1).tolist(),
             "summed_distance_outside_at_failure": float(outside.clamp_min(0).sum(-1)[failed].mean()) if failed.any()
             else 0.0}
@@ -108,9 +115,10 @@ def main(argv: list[str] | None = None) -> None:
     agent.load_state_dict(ckpt["agent"])
     gen = torch.Generator().manual_seed(cfg["eval_seed"])
     report = {"checkpoint": str(args.checkpoint), "budget": ckpt.get("budget", ckpt["interactions"]),
-              "greedy": failures(env, agent, env.task.sample_initial_states(cfg["eval_episodes"], gen))}
+              "greedy": failures(env, agent, env.task.sample_initial_states(cfg["eval_episodes"], gen), gamma)}
     greedy = report["greedy"]
-    print(f"greedy policy from {cfg['eval_episodes']} evaluation states: success {greedy['success_rate']:.0%}; "
+    print(f"greedy policy from {cfg['eval_episodes']} evaluation states: success {greedy['success_rate']:.0%}, "
+          f"start value predicted {greedy['predicted_start_value']:.4f} / realised {greedy['realised_start_return']:.4f}; "
           f"objects inside at failure (0..{env.task.num_objects}): {greedy['objects_inside_at_failure']}; "
           f"summed distance outside at failure {greedy['summed_distance_outside_at_failure']:.1f}")
     gen = torch.Generator().manual_seed(args.seed)

@@ -37,11 +37,11 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import (LOSS_FUNCTIONS, METHODS, VALUE_TRANSFORMS, StartCurriculum, backplay_stages, demonstrations,
+from rtg.algos import (LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, VALUE_TRANSFORMS, StartCurriculum, backplay_stages, demonstrations,
                        evaluate, iher_rewards, make_bc, make_cql, make_dqn, make_td3, random_transitions, rcg_stages,
                        scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
-from rtg.search import generate_dataset, load_dataset, read_metadata
+from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
 from rtg.search.figures import chain
 
 GAMMA = {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}  # Table 2
@@ -52,6 +52,7 @@ DATA_METHODS = ("rtg", "random", "rtg_dr", "backplay", "bc", "cql")  # read (or 
 REPLAY_METHODS = ("rtg", "random", "rtg_dr", "bc", "cql", "scripted")  # sample from an offline buffer
 RESET_POOL_METHODS = ("rtg", "random", "rtg_dr", "scripted")  # start half the episodes from the offline states
 OFFLINE_METHODS = ("bc", "cql")  # never interact
+CHAIN_METHODS = ("rtg", "rtg_dr")  # replay the RTG dataset itself, whose rows chain to the goal
 REPLAY_KEYS = ["observation", "state", "action", ("next", "observation"), ("next", "state"), ("next", "reward"),
                ("next", "done"), ("next", "terminated"), ("next", "truncated")]
 
@@ -77,6 +78,8 @@ class Config:
     loss: str = "l2"  # "l2" | "smooth_l1" (DQN / DDQN TD loss)
     max_grad_norm: float = 0.0  # > 0: clip the gradient norm (DQN / DDQN)
     value_transform: str = "none"  # "none" | "log": DDQN learns log Q (rtg.algos.LogValueDQNLoss)
+    floor_pushes: int = 0  # log Q: values below gamma^floor_pushes are not told apart (0: the horizon)
+    return_bound: bool = False  # RTG rows learn toward at least the return of their replayed chain (log Q only)
     priority_alpha: float = 0.6  # PER exponent of both replay sides (0: uniform sampling)
     priority_beta: float = 0.4  # PER importance-weight exponent
     offline_fraction: float = 0.5
@@ -116,6 +119,9 @@ def parse() -> Config:
                      "(continuous reverse steps do not converge yet)")
     if not (cfg.priority_alpha >= 0 and 0 <= cfg.priority_beta <= 1 and cfg.max_grad_norm >= 0):
         parser.error("--priority-alpha and --max-grad-norm must be >= 0 and --priority-beta in [0, 1]")
+    if cfg.return_bound and not (cfg.value_transform == "log" and cfg.method in CHAIN_METHODS):
+        parser.error(f"--return-bound needs --value-transform log and --method {' / '.join(CHAIN_METHODS)} "
+                     "(the RTG chains)")
     if cfg.interactions < cfg.num_envs or cfg.eval_interval < 1 or cfg.train_frequency < 1:
         parser.error("--interactions must be >= --num-envs, and --eval-interval, --train-frequency >= 1")
     return cfg
@@ -156,8 +162,11 @@ def train(cfg: Config) -> Path:
             data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed, action_mode=mode)
         elif cfg.method == "bc":
             data = demonstrations(data)
+    replay_keys = REPLAY_KEYS + [RETURN_BOUND_KEY] * cfg.return_bound
+    if cfg.return_bound:
+        data[RETURN_BOUND_KEY] = return_lower_bound(chain_pushes(path, env, data), gamma)
     if cfg.method in REPLAY_METHODS:
-        offline = prioritized_buffer(data.batch_size[0], data=data.select(*REPLAY_KEYS), seed=cfg.seed + 1, **per)
+        offline = prioritized_buffer(data.batch_size[0], data=data.select(*replay_keys), seed=cfg.seed + 1, **per)
         offline_fraction = 1.0 if offline_only else cfg.offline_fraction
     if cfg.method in RESET_POOL_METHODS:
         env.set_reset_pool(data["state"], cfg.reset_fraction)
@@ -178,7 +187,8 @@ def train(cfg: Config) -> Path:
         agent = make_dqn(env, gamma, cfg.lr, double=cfg.algo == "ddqn", num_cells=hidden, eps_init=cfg.eps_init,
                          eps_end=cfg.eps_end, eps_steps=int(cfg.eps_fraction * cfg.interactions),
                          target_update_interval=cfg.target_update_interval, loss_function=cfg.loss,
-                         max_grad_norm=cfg.max_grad_norm, value_transform=cfg.value_transform)
+                         max_grad_norm=cfg.max_grad_norm, value_transform=cfg.value_transform,
+                         floor_pushes=cfg.floor_pushes)
 
     # ---- resume
     ckpt_path = run / "checkpoint.pt"
@@ -224,6 +234,8 @@ def train(cfg: Config) -> Path:
             out, td = env.step_and_maybe_reset(td)
             timing["sim"] += time.perf_counter() - t0
             stored = out.select(*REPLAY_KEYS)
+            if cfg.return_bound:  # (no return known for the agent's own rows)
+                stored[RETURN_BOUND_KEY] = torch.zeros(cfg.num_envs)
             rb.extend(iher_rewards(env, stored) if cfg.method == "iher" else stored)
             agent.exploration.step(cfg.num_envs)
             interactions += cfg.num_envs
@@ -273,6 +285,19 @@ def train(cfg: Config) -> Path:
     if wandb_run is not None:
         wandb_run.finish()
     return run
+
+
+def chain_pushes(path: Path, env, data) -> torch.Tensor:
+    """:func:`rtg.search.pushes_to_goal` of the dataset at ``path``, cached in ``path/pushes_to_goal.pt``."""
+    cache, metadata = path / "pushes_to_goal.pt", read_metadata(path)
+    if cache.exists():
+        saved = torch.load(cache)
+        if saved["metadata"] == metadata:  # (else the dataset was regenerated since)
+            return saved["pushes"]
+    pushes = pushes_to_goal(env, data, progress=True)
+    torch.save({"metadata": metadata, "pushes": pushes}, cache.with_suffix(".tmp"))
+    cache.with_suffix(".tmp").replace(cache)
+    return pushes
 
 
 class MetricsLog:

@@ -21,7 +21,7 @@ from torchrl.objectives.utils import distance_loss
 
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["LOSS_FUNCTIONS", "METHODS", "VALUE_TRANSFORMS", "DQNAgent", "LogValueDQNLoss", "evaluate", "make_dqn",
+__all__ = ["LOSS_FUNCTIONS", "METHODS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS", "DQNAgent", "LogValueDQNLoss", "evaluate", "make_dqn",
            "q_network"]
 
 # rtg: the RTG dataset in the mixed replay and the reset pool; vanilla: online data only; iher: online
@@ -30,6 +30,7 @@ __all__ = ["LOSS_FUNCTIONS", "METHODS", "VALUE_TRANSFORMS", "DQNAgent", "LogValu
 # bc, cql: offline on the RTG data (rtg.algos.offline); scripted: like rtg with push-home demonstrations
 # from p(s0) instead (a data ablation: rtg.algos.scripted_transitions)
 LOSS_FUNCTIONS = ("l2", "smooth_l1")
+RETURN_BOUND_KEY = "return_lower_bound"
 VALUE_TRANSFORMS = ("none", "log")
 METHODS = ("rtg", "vanilla", "iher", "random", "rtg_dr", "rcg", "backplay", "bc", "cql", "scripted")
 
@@ -97,7 +98,11 @@ class LogValueDQNLoss(DQNLoss):
     the pushes to go, so ``u* = k log γ``: a fit error in u is a *relative* error in Q, the same at
     the start states as next to the goal, and a wasted push costs ``log γ`` everywhere instead of a
     gap that shrinks with γ^k. Writes ``td_error`` as δ² (in u), like
-    :class:`~torchrl.objectives.DQNLoss`. :func:`make_dqn` builds it with ``value_transform="log"``.
+    :class:`~torchrl.objectives.DQNLoss`. Rows that hold ``"return_lower_bound"`` (a return that
+    some known sequence of pushes from ``(s, a)`` achieves, such as
+    :func:`rtg.search.return_lower_bound` of an RTG chain; 0 where none is known) learn toward at
+    least it: ``Q* >= bound`` keeps ``Q*`` the fixed point. :func:`make_dqn` builds it with
+    ``value_transform="log"``.
 
     Example:
         >>> import torch, rtg
@@ -129,6 +134,8 @@ class LogValueDQNLoss(DQNLoss):
             reward = tensordict["next", "reward"].reshape(-1)
             alive = ~tensordict["next", "terminated"].reshape(-1)
             q_target = reward + self.gamma * alive * u_next.exp()
+            if RETURN_BOUND_KEY in tensordict.keys():  # Q* >= a return known to be reachable
+                q_target = torch.maximum(q_target, tensordict[RETURN_BOUND_KEY].reshape(-1).to(q_target.dtype))
             target = q_target.clamp_min(math.exp(self.log_floor)).log().clamp_max(self.log_ceiling)
         tensordict.set("td_error", (u - target).detach().pow(2)[:, None])
         loss = distance_loss(u, target, self.loss_function)
@@ -140,7 +147,7 @@ class LogValueDQNLoss(DQNLoss):
 def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, num_cells=(512, 512, 128),
              eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 35_000,
              target_update_interval: int = 2_500, loss_function: str = "l2", max_grad_norm: float = 0.0,
-             value_transform: str = "none") -> DQNAgent:
+             value_transform: str = "none", floor_pushes: int = 0) -> DQNAgent:
     """A DQN (``double=False``) or Double DQN agent for a discrete-action env.
 
     Args:
@@ -153,8 +160,10 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
         loss_function: ``"l2"`` or ``"smooth_l1"`` (Huber) on the TD error.
         max_grad_norm: > 0 clips the gradient's global norm (0: no clipping).
         value_transform: ``"none"`` (TorchRL's ``DQNLoss``) or ``"log"`` (:class:`LogValueDQNLoss`,
-            Double DQN on log Q, floored at the value of a success one horizon away, where its
-            output starts).
+            Double DQN on log Q, floored at the value of a success ``floor_pushes`` pushes away,
+            where its output starts).
+        floor_pushes: with ``value_transform="log"``, the pushes to success whose value is the
+            floor, ``γ^floor_pushes`` (0: the env's horizon).
 
     Example:
         >>> import rtg
@@ -175,7 +184,9 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
         raise ValueError("value_transform='log' needs double=True and gamma > 0")
     qnet = q_network(env, num_cells)
     if value_transform == "log":
-        floor = env.horizon * math.log(gamma)
+        if floor_pushes < 0:
+            raise ValueError(f"floor_pushes must be >= 0, got {floor_pushes}")
+        floor = (floor_pushes or env.horizon) * math.log(gamma)
         with torch.no_grad():  # start pessimistic, as Q = 0 does: values rise from the reward, one push per backup
             [m for m in qnet.modules() if isinstance(m, torch.nn.Linear)][-1].bias.fill_(floor)
         loss = LogValueDQNLoss(qnet, gamma, log_floor=floor, loss_function=loss_function)

@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDict
 
 import rtg
-from rtg.algos import evaluate, make_bc, make_cql, make_dqn
+from rtg.algos import RETURN_BOUND_KEY, evaluate, make_bc, make_cql, make_dqn
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -89,6 +89,13 @@ def test_log_value_target_is_the_transformed_bellman_target():
     out = batch.clone()
     loss(out)
     assert torch.allclose(out["td_error"][:, 0], (u - expected).pow(2), rtol=1e-5, atol=1e-7)
+    bound = torch.zeros(32)  # a known return lifts the target to its log, and only where it is higher
+    bound[4:12] = 0.8 ** torch.arange(8.0)
+    out = batch.clone().set(RETURN_BOUND_KEY, bound)
+    loss(out)
+    lifted = torch.maximum(expected, bound.clamp_min(math.exp(env.horizon * math.log(0.8))).log())
+    assert (lifted > expected).any() and (lifted == expected).any()
+    assert torch.allclose(out["td_error"][:, 0], (u - lifted).pow(2), rtol=1e-5, atol=1e-7)
 
 
 def test_evaluate_counts_success_at_the_first_step():
@@ -99,11 +106,10 @@ def test_evaluate_counts_success_at_the_first_step():
     assert 0.0 <= out["success_rate"] <= 1.0 and 1.0 <= out["episode_length"] <= env.horizon
 
 
-def _run(recipe, out, method, interactions, dataset=None, stop_after=0, algo="ddqn"):
+def _run(recipe, out, method, interactions, dataset=None, stop_after=0, algo="ddqn", **options):
     cfg = recipe.Config(method=method, algo=algo, interactions=interactions, eval_interval=400, learning_starts=200,
                         eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, out=str(out),
-                        dataset_transitions=64,
-                        dataset=str(dataset or ""), stop_after=stop_after)
+                        dataset_transitions=64, dataset=str(dataset or ""), stop_after=stop_after, **options)
     return recipe.train(cfg)
 
 
@@ -122,6 +128,9 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
         assert rows[-1]["grad_steps"] == (800 - 200) // 4 + 2  # every 4 interactions after learning_starts
         assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)
         assert (run / "metrics.csv").read_text().count("\n") == 3
+    # log Q with the RTG chains' returns as lower bounds (replayed once, then cached beside the dataset)
+    _run(recipe, tmp_path / "bound", "rtg", 400, tmp_path / "data", value_transform="log", return_bound=True)
+    assert (tmp_path / "data" / "pushes_to_goal.pt").exists()
     full = [json.loads(line) for line in (tmp_path / "full/gathering/rtg-ddqn/seed0/metrics.jsonl").read_text().splitlines()]
     _run(recipe, tmp_path / "split", "rtg", 800, tmp_path / "data", stop_after=400)  # interrupted at 400
     run = _run(recipe, tmp_path / "split", "rtg", 800, tmp_path / "data")  # resumes from the checkpoint
@@ -132,7 +141,7 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     # the diagnosis reads the run's checkpoint and its dataset
     _recipe("diagnose").main([str(run / "checkpoint.pt"), "--probe-states", "32"])
     report = json.loads((run / "diagnosis.json").read_text())
-    assert 0.0 <= report["greedy"]["success_rate"] <= 1.0
+    assert 0.0 <= report["greedy"]["success_rate"] <= 1.0 and report["greedy"]["predicted_start_value"] != 0
     assert sum(report["greedy"]["objects_inside_at_failure"]) == report["greedy"]["failures"]
     assert all(0.0 <= v <= 1.0 for v in report["direction_probe"].values())
     assert [r["depth"] for r in report["bellman"]] == [1]  # the tiny dataset is one reverse step deep

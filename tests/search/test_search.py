@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 import rtg
-from rtg.search import beam_search, generate_dataset, load_dataset, rank
+from rtg.search import beam_search, generate_dataset, load_dataset, pushes_to_goal, rank, return_lower_bound
 
 SMALL = dict(breadth=2, depth=2)
 
@@ -57,6 +57,27 @@ def test_kept_ranks_never_get_worse_and_chains_hold(search):
     successor = data["state"][data["parent"][good]]
     gap = (data["next", "state"][good][:, 1:, :2] - successor[:, 1:, :2]).norm(dim=-1).mean(-1)
     assert torch.allclose(gap, data["gap"][good].to(gap))
+
+
+def test_pushes_to_goal_is_what_replaying_the_chain_through_env_step_gives(search):
+    env, *_, data, _ = search
+    pushes = pushes_to_goal(env, data, chunk=37)  # (a chunk that splits the rows unevenly)
+    n = data.batch_size[0]
+    stepper = rtg.make_env("gathering", num_envs=n, seed=0)
+    td = stepper.reset(TensorDict({"state": data["state"]}, [n]), set_state=True)
+    row, expected = torch.arange(n), torch.full((n,), -1)
+    for k in range(1, int(data["depth"].max()) + 2):  # each row's own push, then its ancestors' pushes
+        going = (expected < 0) & (row >= 0)
+        td["action"] = torch.where(going, data["action"][row.clamp_min(0)], 0)
+        nxt = stepper.step(td)["next"]
+        expected[going & nxt["reward"][:, 0].bool()] = k
+        row = torch.where(going, data["parent"][row.clamp_min(0)], -1)
+        td = stepper.reset(TensorDict({"state": torch.where(going[:, None, None], nxt["state"], td["state"])}, [n]),
+                           set_state=True)
+    assert torch.equal(pushes, expected)
+    assert (pushes == 1).sum() == data["next", "reward"].sum() and (pushes > 1).any() and (pushes < 0).any()
+    bound = return_lower_bound(pushes, 0.8)
+    assert torch.allclose(bound, torch.where(pushes > 0, 0.8 ** (pushes - 1.0), 0.0))
 
 
 def test_patience_searches_on_past_stale_depths(search):
