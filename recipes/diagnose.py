@@ -111,14 +111,16 @@ def main(argv: list[str] | None = None) -> None:
     extra = {"terminate_outside": cfg.get("terminate_outside", False)}
     env = rtg.make_env(task, num_envs=cfg["eval_episodes"], seed=cfg["eval_seed"], **extra)
     agent = make_dqn(env, gamma, num_cells=[int(h) for h in cfg["hidden"].split(",")],
-                     value_transform=cfg.get("value_transform", "none"))
+                     value_transform=cfg.get("value_transform", "none"), layer_norm=cfg.get("layer_norm", False),
+                     architecture=cfg.get("network", "mlp"))
     agent.load_state_dict(ckpt["agent"])
     gen = torch.Generator().manual_seed(cfg["eval_seed"])
     report = {"checkpoint": str(args.checkpoint), "budget": ckpt.get("budget", ckpt["interactions"]),
               "greedy": failures(env, agent, env.task.sample_initial_states(cfg["eval_episodes"], gen), gamma)}
     greedy = report["greedy"]
     print(f"greedy policy from {cfg['eval_episodes']} evaluation states: success {greedy['success_rate']:.0%}, "
-          f"start value predicted {greedy['predicted_start_value']:.4f} / realised {greedy['realised_start_return']:.4f}; "
+          f"start value predicted {greedy['predicted_start_value']:.4f} / "
+          f"realised {greedy['realised_start_return']:.4f}; "
           f"objects inside at failure (0..{env.task.num_objects}): {greedy['objects_inside_at_failure']}; "
           f"summed distance outside at failure {greedy['summed_distance_outside_at_failure']:.1f}")
     gen = torch.Generator().manual_seed(args.seed)

@@ -37,9 +37,9 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import (LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, VALUE_TRANSFORMS, StartCurriculum, backplay_stages, demonstrations,
-                       evaluate, iher_rewards, make_bc, make_cql, make_dqn, make_td3, random_transitions, rcg_stages,
-                       scripted_transitions)
+from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, VALUE_TRANSFORMS, StartCurriculum,
+                       backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql, make_dqn, make_td3,
+                       random_transitions, rcg_stages, scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
 from rtg.search.figures import chain
@@ -94,6 +94,8 @@ class Config:
     eval_episodes: int = 100
     eval_seed: int = 12_345
     hidden: str = "512,512,128"
+    network: str = "mlp"  # DQN / DDQN: "mlp" (the paper's) | "objects" (one head shared by all objects)
+    layer_norm: bool = False  # DQN / DDQN: LayerNorm after every hidden layer (RLPD's critic; not in the paper)
     out: str = "results"
     stop_after: int = 0  # >0: stop at the first checkpoint past this many interactions (rerun to resume)
     wandb: bool = False
@@ -110,7 +112,8 @@ def parse() -> Config:
     cfg = Config(**vars(parser.parse_args()))
     checks = [("task", cfg.task in rtg.TASKS, rtg.TASKS), ("algo", cfg.algo in ALGOS, ALGOS),
               ("method", cfg.method in METHODS, METHODS), ("loss", cfg.loss in LOSS_FUNCTIONS, LOSS_FUNCTIONS),
-              ("value_transform", cfg.value_transform in VALUE_TRANSFORMS, VALUE_TRANSFORMS)]
+              ("value_transform", cfg.value_transform in VALUE_TRANSFORMS, VALUE_TRANSFORMS),
+              ("network", cfg.network in ARCHITECTURES, ARCHITECTURES)]
     for name, ok, allowed in checks:
         if not ok:
             parser.error(f"--{name.replace('_', '-')} must be one of {allowed}, got {getattr(cfg, name)!r}")
@@ -188,7 +191,8 @@ def train(cfg: Config) -> Path:
                          eps_end=cfg.eps_end, eps_steps=int(cfg.eps_fraction * cfg.interactions),
                          target_update_interval=cfg.target_update_interval, loss_function=cfg.loss,
                          max_grad_norm=cfg.max_grad_norm, value_transform=cfg.value_transform,
-                         floor_pushes=cfg.floor_pushes)
+                         floor_pushes=cfg.floor_pushes, layer_norm=cfg.layer_norm,
+                         architecture=cfg.network)
 
     # ---- resume
     ckpt_path = run / "checkpoint.pt"

@@ -19,10 +19,11 @@ from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 
+from rtg.algos.networks import ObjectQNetwork
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["LOSS_FUNCTIONS", "METHODS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS", "DQNAgent", "LogValueDQNLoss", "evaluate", "make_dqn",
-           "q_network"]
+__all__ = ["ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS", "DQNAgent",
+           "LogValueDQNLoss", "evaluate", "make_dqn", "q_network"]
 
 # rtg: the RTG dataset in the mixed replay and the reset pool; vanilla: online data only; iher: online
 # data with the implicit-HER reward; random: like rtg with random-policy transitions instead; rtg_dr:
@@ -32,6 +33,7 @@ __all__ = ["LOSS_FUNCTIONS", "METHODS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS", 
 LOSS_FUNCTIONS = ("l2", "smooth_l1")
 RETURN_BOUND_KEY = "return_lower_bound"
 VALUE_TRANSFORMS = ("none", "log")
+ARCHITECTURES = ("mlp", "objects")
 METHODS = ("rtg", "vanilla", "iher", "random", "rtg_dr", "rcg", "backplay", "bc", "cql", "scripted")
 
 
@@ -147,7 +149,8 @@ class LogValueDQNLoss(DQNLoss):
 def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, num_cells=(512, 512, 128),
              eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 35_000,
              target_update_interval: int = 2_500, loss_function: str = "l2", max_grad_norm: float = 0.0,
-             value_transform: str = "none", floor_pushes: int = 0) -> DQNAgent:
+             value_transform: str = "none", floor_pushes: int = 0, layer_norm: bool = False,
+             architecture: str = "mlp") -> DQNAgent:
     """A DQN (``double=False``) or Double DQN agent for a discrete-action env.
 
     Args:
@@ -164,6 +167,8 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
             where its output starts).
         floor_pushes: with ``value_transform="log"``, the pushes to success whose value is the
             floor, ``γ^floor_pushes`` (0: the env's horizon).
+        layer_norm: LayerNorm after every hidden layer of the Q network (:func:`q_network`).
+        architecture: ``"mlp"`` or ``"objects"`` (:func:`q_network`).
 
     Example:
         >>> import rtg
@@ -182,7 +187,7 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
         raise ValueError(f"value_transform must be one of {VALUE_TRANSFORMS}, got {value_transform!r}")
     if value_transform == "log" and not (double and gamma > 0):
         raise ValueError("value_transform='log' needs double=True and gamma > 0")
-    qnet = q_network(env, num_cells)
+    qnet = q_network(env, num_cells, layer_norm, architecture)
     if value_transform == "log":
         if floor_pushes < 0:
             raise ValueError(f"floor_pushes must be >= 0, got {floor_pushes}")
@@ -197,12 +202,32 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
     return DQNAgent.assemble(env, qnet, loss, target, lr, eps_init, eps_end, eps_steps, max_grad_norm)
 
 
-def q_network(env: PushEnv, num_cells=(512, 512, 128)) -> QValueActor:
-    """The MLP from observations to one value per discrete push, as a greedy TorchRL Q actor."""
+def q_network(env: PushEnv, num_cells=(512, 512, 128), layer_norm: bool = False,
+              architecture: str = "mlp") -> QValueActor:
+    """The network from observations to one value per discrete push, as a greedy TorchRL Q actor.
+
+    Args:
+        env: a discrete-action env.
+        num_cells: hidden sizes of the MLP (``architecture="mlp"``); the object network uses the
+            last one as its width.
+        layer_norm: a LayerNorm after every hidden layer of the MLP (before its ReLU), as RLPD's
+            critic (Ball et al., 2023), which bounds how far values extrapolate beyond the data.
+        architecture: ``"mlp"`` (the paper's flat MLP) or ``"objects"``
+            (:class:`rtg.algos.networks.ObjectQNetwork`, one head shared by every object).
+    """
     if env.action_mode != "discrete":
         raise ValueError("a Q network needs a discrete-action env (action_mode='discrete')")
+    if architecture not in ARCHITECTURES:
+        raise ValueError(f"architecture must be one of {ARCHITECTURES}, got {architecture!r}")
+    if architecture == "objects":
+        if layer_norm:
+            raise ValueError("layer_norm applies to architecture='mlp' only")
+        net = ObjectQNetwork(env.task.num_objects, width=int(num_cells[-1]))
+        return QValueActor(net, in_keys=["observation"], spec=env.action_spec_unbatched)
+    norm = {"norm_class": torch.nn.LayerNorm, "norm_kwargs": [{"normalized_shape": n} for n in num_cells]} \
+        if layer_norm else {}
     mlp = MLP(in_features=env.task.observation_size, out_features=env.num_actions, num_cells=list(num_cells),
-              activation_class=torch.nn.ReLU)
+              activation_class=torch.nn.ReLU, **norm)
     return QValueActor(mlp, in_keys=["observation"], spec=env.action_spec_unbatched)
 
 

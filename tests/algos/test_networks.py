@@ -1,0 +1,44 @@
+"""The object-centric Q network: action layout, weight sharing across objects, and its options."""
+
+import pytest
+import torch
+
+import rtg
+from rtg.algos import ObjectQNetwork, make_dqn
+
+
+def test_blocks_follow_the_action_layout_and_swap_with_their_objects():
+    torch.manual_seed(0)
+    net = ObjectQNetwork(num_objects=6, width=16)
+    with torch.no_grad():  # without the slot one-hots the network is exactly permutation-equivariant
+        net.encoder[0].weight[:, 4:] = 0.0
+    obs = torch.randn(3, 24)
+    perm = torch.tensor([2, 0, 1, 5, 3, 4])
+    swapped = obs.view(3, 6, 4)[:, perm].reshape(3, 24)
+    q, q_swapped = net(obs).view(3, 6, 8), net(swapped).view(3, 6, 8)
+    assert torch.allclose(q_swapped, q[:, perm], atol=1e-6)  # object perm[k]'s 8 pushes moved to block k
+    assert not torch.allclose(q_swapped, q, atol=1e-3)
+
+
+def test_slots_tell_objects_apart_and_bad_options_are_named():
+    torch.manual_seed(0)
+    net = ObjectQNetwork(num_objects=2, width=8)
+    same = torch.ones(1, 8)  # two identical objects: only their slots differ
+    q = net(same).view(2, 8)
+    assert not torch.allclose(q[0], q[1])
+    with pytest.raises(ValueError, match="num_objects"):
+        ObjectQNetwork(num_objects=0)
+    env = rtg.make_env("gathering", num_envs=2, seed=0)
+    with pytest.raises(ValueError, match="architecture"):
+        make_dqn(env, 0.8, architecture="transformer")
+    with pytest.raises(ValueError, match="layer_norm"):
+        make_dqn(env, 0.8, architecture="objects", layer_norm=True)
+
+
+def test_a_log_value_agent_on_objects_starts_at_the_floor():
+    env = rtg.make_env("gathering", num_envs=4, seed=0)
+    agent = make_dqn(env, 0.8, num_cells=(16,), value_transform="log", architecture="objects")
+    values = agent.qnet(env.reset())["action_value"]
+    assert values.shape == (4, 48)
+    floor = env.horizon * torch.log(torch.tensor(0.8))
+    assert torch.allclose(agent.qnet.module[0].module.head[-1].bias, floor.expand(8))  # the output layer
