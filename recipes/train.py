@@ -122,6 +122,9 @@ def parse() -> Config:
                      "(continuous reverse steps do not converge yet)")
     if not (cfg.priority_alpha >= 0 and 0 <= cfg.priority_beta <= 1 and cfg.max_grad_norm >= 0):
         parser.error("--priority-alpha and --max-grad-norm must be >= 0 and --priority-beta in [0, 1]")
+    if (cfg.network != "mlp" or cfg.layer_norm) and (cfg.algo == "td3" or cfg.method in OFFLINE_METHODS):
+        parser.error("--network and --layer-norm shape the DQN / DDQN Q network; "
+                     "not for --algo td3 or --method bc / cql")
     if cfg.return_bound and not (cfg.value_transform == "log" and cfg.method in CHAIN_METHODS):
         parser.error(f"--return-bound needs --value-transform log and --method {' / '.join(CHAIN_METHODS)} "
                      "(the RTG chains)")
