@@ -48,11 +48,13 @@ def failures(env, agent, states: torch.Tensor, gamma: float) -> dict:
     """Greedy episodes from ``states``: success, predicted and realised start values, and where the
     failures left the objects."""
     td = env.reset(TensorDict({"state": states}, [env.num_envs]), set_state=True)
-    predicted = q_values(agent, td["observation"]).amax(-1)
     final, alive = states.clone(), torch.ones(env.num_envs, dtype=torch.bool)
     realised = torch.zeros(env.num_envs)
     for k in range(env.horizon):
-        td["action"] = q_values(agent, td["observation"]).argmax(-1)
+        values = q_values(agent, td["observation"])
+        if k == 0:
+            predicted = values.amax(-1)
+        td["action"] = values.argmax(-1)
         nxt = env.step(td)["next"]
         final[alive] = nxt["state"][alive]
         realised += alive * nxt["reward"][:, 0] * gamma ** k

@@ -187,10 +187,10 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
         raise ValueError(f"value_transform must be one of {VALUE_TRANSFORMS}, got {value_transform!r}")
     if value_transform == "log" and not (double and gamma > 0):
         raise ValueError("value_transform='log' needs double=True and gamma > 0")
+    if floor_pushes < 0 or (floor_pushes and value_transform != "log"):
+        raise ValueError(f"floor_pushes must be >= 0 and is for value_transform='log' only, got {floor_pushes}")
     qnet = q_network(env, num_cells, layer_norm, architecture)
     if value_transform == "log":
-        if floor_pushes < 0:
-            raise ValueError(f"floor_pushes must be >= 0, got {floor_pushes}")
         floor = (floor_pushes or env.horizon) * math.log(gamma)
         with torch.no_grad():  # start pessimistic, as Q = 0 does: values rise from the reward, one push per backup
             [m for m in qnet.modules() if isinstance(m, torch.nn.Linear)][-1].bias.fill_(floor)
@@ -223,12 +223,12 @@ def q_network(env: PushEnv, num_cells=(512, 512, 128), layer_norm: bool = False,
         if layer_norm:
             raise ValueError("layer_norm applies to architecture='mlp' only")
         net = ObjectQNetwork(env.task.num_objects, width=int(num_cells[-1]))
-        return QValueActor(net, in_keys=["observation"], spec=env.action_spec_unbatched)
-    norm = {"norm_class": torch.nn.LayerNorm, "norm_kwargs": [{"normalized_shape": n} for n in num_cells]} \
-        if layer_norm else {}
-    mlp = MLP(in_features=env.task.observation_size, out_features=env.num_actions, num_cells=list(num_cells),
-              activation_class=torch.nn.ReLU, **norm)
-    return QValueActor(mlp, in_keys=["observation"], spec=env.action_spec_unbatched)
+    else:
+        norm = {"norm_class": torch.nn.LayerNorm, "norm_kwargs": [{"normalized_shape": n} for n in num_cells]} \
+            if layer_norm else {}
+        net = MLP(in_features=env.task.observation_size, out_features=env.num_actions, num_cells=list(num_cells),
+                  activation_class=torch.nn.ReLU, **norm)
+    return QValueActor(net, in_keys=["observation"], spec=env.action_spec_unbatched)
 
 
 @torch.no_grad()

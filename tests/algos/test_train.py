@@ -59,7 +59,7 @@ def test_gradient_clipping_bounds_the_norm_and_bad_options_are_named():
     agent.update(batch.clone())
     norm = torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in agent.loss.parameters() if p.grad is not None]))
     assert norm <= 0.5 + 1e-5
-    for bad in ({"loss_function": "l1"}, {"max_grad_norm": -1.0}):
+    for bad in ({"loss_function": "l1"}, {"max_grad_norm": -1.0}, {"floor_pushes": -1}, {"floor_pushes": 20}):
         try:
             make_dqn(env, 0.8, num_cells=(8,), **bad)
         except ValueError as e:
