@@ -42,3 +42,14 @@ def test_a_log_value_agent_on_objects_starts_at_the_floor():
     assert values.shape == (4, 48)
     floor = env.horizon * torch.log(torch.tensor(0.8))
     assert torch.allclose(agent.qnet.module[0].module.head[-1].bias, floor.expand(8))  # the output layer
+
+
+def test_the_factored_forward_equals_the_head_on_concatenated_features():
+    torch.manual_seed(0)
+    net = ObjectQNetwork(num_objects=5, width=32).double()
+    obs = torch.randn(7, 20, dtype=torch.float64)
+    objects = obs.view(7, 5, 4)  # the definition, written out: encoder on [object, slot], head on [h_i, mean, max]
+    h = net.encoder(torch.cat([objects, torch.eye(5, dtype=torch.float64).expand(7, 5, 5)], -1))
+    context = torch.cat([h.mean(-2), h.amax(-2)], -1).unsqueeze(-2).expand(7, 5, 64)
+    expected = net.head(torch.cat([h, context], -1)).flatten(-2)
+    assert torch.allclose(net(obs), expected, atol=1e-12)
