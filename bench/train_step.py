@@ -1,0 +1,94 @@
+"""Training-step benchmark: ms per replay sample, gradient step and priority update, per Q network.
+
+What one iteration of ``recipes/train.py``'s inner loop costs apart from simulation: a batch from
+:class:`rtg.data.MixedReplayBuffer` (two prioritized sides, 50 / 50), one Double DQN gradient step
+(the paper's TD loss or ``--value-transform log``) and the priority write-back, for the paper's MLP
+``[512, 512, 128]`` and the object network (``--network objects``). Both buffers hold random-policy
+Gathering transitions (the cost does not depend on what they hold). All configurations are timed
+interleaved, round by round, so that load drifts hit them alike; medians are reported.
+
+Usage:
+    python bench/train_step.py [--batch 512] [--rounds 40]
+
+Writes bench/results/train_step.json next to this file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+import rtg
+from rtg.algos import make_dqn
+from rtg.data import MixedReplayBuffer, prioritized_buffer
+
+KEYS = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+        ("next", "terminated")]
+CONFIGS = [("mlp", "none"), ("mlp", "log"), ("objects", "none"), ("objects", "log")]
+
+
+def random_transitions(env, steps: int) -> TensorDict:
+    """``steps × env.num_envs`` transitions of uniformly random pushes."""
+    td, out = env.reset(), []
+    for _ in range(steps):
+        td["action"] = torch.randint(env.num_actions, (env.num_envs,))
+        stepped, td = env.step_and_maybe_reset(td)
+        out.append(stepped.select(*KEYS).clone())
+    return torch.cat(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batch", type=int, default=512)
+    parser.add_argument("--rounds", type=int, default=40)
+    args = parser.parse_args()
+    if args.batch < 2 or args.rounds < 1:
+        parser.error("--batch must be >= 2 and --rounds >= 1")
+
+    env = rtg.make_env("gathering", num_envs=64, seed=0)
+    data = random_transitions(env, 32)
+    half = data.shape[0] // 2
+    rb = MixedReplayBuffer(prioritized_buffer(half, data=data[:half]), prioritized_buffer(half, data=data[half:]),
+                           0.5, batch_size=args.batch)
+    agents = {(net, vt): make_dqn(env, 0.8, value_transform=vt, architecture=net) for net, vt in CONFIGS}
+    times = {key: {"sample": [], "gradient": [], "priority": []} for key in agents}
+    for r in range(args.rounds + 1):  # round 0 warms up
+        for key, agent in agents.items():
+            t0 = time.perf_counter()
+            batch = rb.sample()
+            t1 = time.perf_counter()
+            agent.update(batch)
+            t2 = time.perf_counter()
+            rb.update_tensordict_priority(batch)
+            t3 = time.perf_counter()
+            if r:
+                for part, dt in zip(("sample", "gradient", "priority"), (t1 - t0, t2 - t1, t3 - t2)):
+                    times[key][part].append(1e3 * dt)
+
+    rows = []
+    print(f"{'network':>8} {'loss':>5} {'sample ms':>10} {'grad ms':>8} {'prio ms':>8} {'total ms':>9} {'× mlp':>6}")
+    for (net, vt), parts in times.items():
+        med = {part: statistics.median(v) for part, v in parts.items()}
+        total = sum(med.values())
+        rows.append({"network": net, "value_transform": vt, **{f"{k}_ms": v for k, v in med.items()}, "total_ms": total})
+    mlp_total = {row["value_transform"]: row["total_ms"] for row in rows if row["network"] == "mlp"}
+    for row in rows:
+        row["ratio_to_mlp"] = row["total_ms"] / mlp_total[row["value_transform"]]
+        print(f"{row['network']:>8} {row['value_transform']:>5} {row['sample_ms']:>10.2f} {row['gradient_ms']:>8.2f} "
+              f"{row['priority_ms']:>8.2f} {row['total_ms']:>9.2f} {row['ratio_to_mlp']:>6.2f}")
+    out = Path(__file__).parent / "results" / "train_step.json"
+    out.write_text(json.dumps({"batch": args.batch, "rounds": args.rounds, "torch": torch.__version__,
+                               "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+                               "rows": rows}, indent=1) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
