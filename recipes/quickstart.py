@@ -4,7 +4,9 @@
 
 1. generates a small RTG dataset by beam search backwards from goal states (``recipes/generate.py``),
 2. trains Double DQN with it (``--method rtg``) and without it (``--method vanilla``) for
-   ``--interactions`` each (``recipes/train.py``; the paper trains for 350k),
+   ``--interactions`` each (``recipes/train.py``; the paper trains for 350k), with the settings that
+   learn within this budget: log Q and the object network (``--value-transform log --network
+   objects``; the paper's MLP and TD loss need far more interactions, see results/README.md),
 3. plots both learning curves (``recipes/plot.py``) and renders one greedy episode of the RTG
    agent as a GIF.
 Takes a few minutes on two CPU cores; every step resumes if interrupted.
@@ -29,6 +31,8 @@ from rtg.search import generate_dataset
 sys.path.insert(0, str(Path(__file__).parent))
 from train import Config, train  # noqa: E402  (the training recipe beside this file)
 
+AGENT = {"value_transform": "log", "architecture": "objects"}  # make_dqn's names for train's two flags
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -49,6 +53,7 @@ def main() -> None:
     for method in ("rtg", "vanilla"):
         cfg = Config(task="gathering", algo="ddqn", method=method, seed=args.seed, interactions=args.interactions,
                      eval_interval=args.interactions // 4, eval_episodes=50, learning_starts=1000,
+                     value_transform=AGENT["value_transform"], network=AGENT["architecture"],
                      dataset=str(data), out=str(runs))
         run = train(cfg)
         print(f"{method}-ddqn: {(run / 'metrics.csv').read_text().splitlines()[-1]}")
@@ -57,7 +62,7 @@ def main() -> None:
 
     # one greedy episode of the RTG agent, rendered
     env = rtg.make_env("gathering", num_envs=1, seed=args.seed)
-    agent = make_dqn(env, gamma=0.8, double=True)
+    agent = make_dqn(env, gamma=0.8, double=True, **AGENT)
     ckpt = torch.load(runs / "gathering" / "rtg-ddqn" / f"seed{args.seed}" / "checkpoint.pt", weights_only=False)
     agent.load_state_dict(ckpt["agent"])
     start = env.task.sample_initial_states(1, torch.Generator().manual_seed(args.seed + 7))
