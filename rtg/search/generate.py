@@ -18,7 +18,7 @@ import rtg
 from rtg.search.beam import beam_search
 from rtg.search.dataset import finished_shards, load_dataset, read_metadata, write_metadata, write_shard
 
-__all__ = ["generate_dataset", "summary_table"]
+__all__ = ["branching", "generate_dataset", "summary_table"]
 
 
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 4,
@@ -85,12 +85,12 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         r += 1
     bar.close()
     meta["rounds"] = [rounds[i] for i in sorted(rounds)]
-    meta = _summarise(meta, load_dataset(out, task))
+    meta = _summarise(meta, load_dataset(out, task), gap_tolerance)
     write_metadata(out, meta)
     return meta
 
 
-def _summarise(meta: dict, data=None) -> dict:
+def _summarise(meta: dict, data=None, gap_tolerance: float = 0.02) -> dict:
     """Counts and statistics over all finished rounds (and over the stored transitions when given)."""
     rounds = meta["rounds"]
     closed = [c for r in rounds for c in r["closed_fraction"]]
@@ -110,7 +110,47 @@ def _summarise(meta: dict, data=None) -> dict:
         out["reward_fraction"] = float(data["next", "reward"].mean())
         out["converged_fraction"] = float(data["converged"].double().mean())
         out["replay_gap_quantiles_converged"] = _quantiles(gap.tolist())
+        out["branching"] = branching(data, gap_tolerance)
     return out
+
+
+def branching(data, gap_tolerance: float = 0.02) -> dict:
+    """What the search found below each expanded node (goals excluded), averaged over the nodes.
+
+    ``stored``: transitions kept per node (of its 48 candidates, those with a collision-free
+    predecessor and pusher start); ``genuine``: of these, predecessors that converged and replay
+    within ``gap_tolerance`` (the ones the beam may expand); ``improving``: genuine predecessors
+    ranked closer to the target than the node; ``without_improving``: the fraction of nodes with
+    none. Where ``improving`` is small the pairs stop early and the beams close little of their
+    distance.
+
+    Args:
+        data: a dataset with the ``parent``, ``rank``, ``converged`` and ``gap`` columns of
+            :func:`rtg.search.beam_search`.
+        gap_tolerance: the search's gap tolerance.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rows = TensorDict({"parent": torch.tensor([-1, 0, 0]), "rank": torch.tensor([5.0, 4.0, 6.0]),
+        ...                    "converged": torch.tensor([True, True, False]),
+        ...                    "gap": torch.tensor([0.0, 0.0, 0.0])}, batch_size=[3])
+        >>> branching(rows)
+        {'nodes': 1, 'stored': 2.0, 'genuine': 1.0, 'improving': 1.0, 'without_improving': 0.0}
+    """
+    parent, rank = data["parent"], data["rank"].double()
+    genuine = data["converged"] & (data["gap"] <= gap_tolerance)
+    child = parent >= 0
+    nodes, slot = parent[child].unique(return_inverse=True)
+    if nodes.numel() == 0:
+        return {"nodes": 0}
+
+    def count(mask: torch.Tensor) -> torch.Tensor:  # per node, its children where mask holds
+        return torch.zeros(nodes.numel(), dtype=torch.float64).index_add_(0, slot, mask[child].double())
+
+    improving = count(genuine & (rank < rank[parent.clamp_min(0)]))
+    return {"nodes": nodes.numel(), "stored": float(count(child).mean()), "genuine": float(count(genuine).mean()),
+            "improving": float(improving.mean()), "without_improving": float((improving == 0).double().mean())}
 
 
 def _quantiles(values) -> dict:
@@ -136,5 +176,10 @@ def summary_table(meta: dict) -> str:
         ("replay gap (converged): median / q90", f"{g.get('q50', float('nan')):.2g} / {g.get('q90', float('nan')):.2g}"),
         ("transitions per depth", " ".join(str(n) for n in meta["transitions_per_depth"])),
     ]
+    b = meta.get("branching", {})
+    if b.get("nodes"):
+        rows.append(("per expanded node: stored / genuine / rank-improving",
+                     f"{b['stored']:.1f} / {b['genuine']:.1f} / {b['improving']:.1f} "
+                     f"(none improving: {b['without_improving']:.0%})"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows) + "\n"

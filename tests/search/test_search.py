@@ -8,6 +8,7 @@ from tensordict import TensorDict
 
 import rtg
 from rtg.search import beam_search, generate_dataset, load_dataset, pushes_to_goal, rank, return_lower_bound
+from rtg.search.generate import branching
 
 SMALL = dict(breadth=2, depth=2)
 
@@ -78,6 +79,23 @@ def test_pushes_to_goal_is_what_replaying_the_chain_through_env_step_gives(searc
     assert (pushes == 1).sum() == data["next", "reward"].sum() and (pushes > 1).any() and (pushes < 0).any()
     bound = return_lower_bound(pushes, 0.8)
     assert torch.allclose(bound, torch.where(pushes > 0, 0.8 ** (pushes - 1.0), 0.0))
+
+
+def test_branching_counts_each_expanded_nodes_children_as_a_loop_over_nodes_does(search):
+    *_, data, _ = search
+    genuine = data["converged"] & (data["gap"] <= 0.02)
+    per_node = []
+    for node in data["parent"][data["parent"] >= 0].unique().tolist():
+        kids = data["parent"] == node
+        better = genuine & kids & (data["rank"] < data["rank"][node])
+        per_node.append((int(kids.sum()), int((genuine & kids).sum()), int(better.sum())))
+    expected = torch.tensor(per_node, dtype=torch.float64)
+    stats = branching(data)
+    assert stats["nodes"] == len(per_node) > 0
+    assert stats["stored"] == pytest.approx(float(expected[:, 0].mean()))
+    assert stats["genuine"] == pytest.approx(float(expected[:, 1].mean()))
+    assert stats["improving"] == pytest.approx(float(expected[:, 2].mean()))
+    assert stats["without_improving"] == pytest.approx(float((expected[:, 2] == 0).double().mean()))
 
 
 def test_patience_searches_on_past_stale_depths(search):
