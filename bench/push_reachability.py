@@ -23,6 +23,7 @@ Writes bench/results/push_reachability.json next to this file.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import time
@@ -34,7 +35,7 @@ import rtg
 from rtg.sim.scenes import PARKED
 
 
-def end_angles(env, body: int, start_angles: torch.Tensor, angle: float) -> torch.Tensor:
+def end_angles(env, body: int, start_angles: torch.Tensor, *, angle: float) -> torch.Tensor:
     """End orientations of ``body`` pushed alone from each start orientation along ``angle``."""
     n = env.sim.num_bodies
     k = start_angles.numel()
@@ -115,9 +116,7 @@ def main() -> None:
     for body in range(1, env.sim.num_bodies):
         fractions, turn, jumps = [], 0.0, 0
         for j in range(args.directions):
-            def push(angles: torch.Tensor) -> torch.Tensor:
-                return end_angles(env, body, angles, 2 * math.pi * j / args.directions)
-
+            push = functools.partial(end_angles, env, body, angle=2 * math.pi * j / args.directions)
             end = push(start)
             turn = max(turn, float(wrapped(end - start).abs().max()))
             firsts, spans, true_jumps = image_pieces(push, start, end, args.jump)
