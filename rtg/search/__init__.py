@@ -2,10 +2,10 @@
 
 from rtg.search.beam import SearchStats, beam_search, rank, transitions
 from rtg.search.dataset import FORMAT_VERSION, load_dataset, read_metadata
-from rtg.search.generate import generate_dataset
+from rtg.search.generate import branching, generate_dataset
 from rtg.search.returns import pushes_to_goal, return_lower_bound
 
 __all__ = [
-    "FORMAT_VERSION", "SearchStats", "beam_search", "generate_dataset", "load_dataset", "pushes_to_goal", "rank",
+    "FORMAT_VERSION", "SearchStats", "beam_search", "branching", "generate_dataset", "load_dataset", "pushes_to_goal", "rank",
     "read_metadata", "return_lower_bound", "transitions",
 ]

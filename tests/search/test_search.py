@@ -7,8 +7,8 @@ import torch
 from tensordict import TensorDict
 
 import rtg
-from rtg.search import beam_search, generate_dataset, load_dataset, pushes_to_goal, rank, return_lower_bound
-from rtg.search.generate import branching
+from rtg.search import (beam_search, branching, generate_dataset, load_dataset, pushes_to_goal, rank,
+                        return_lower_bound)
 
 SMALL = dict(breadth=2, depth=2)
 
