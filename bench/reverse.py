@@ -10,12 +10,17 @@ candidates (median, max), constraint violation and replay gap (median over conve
 whether any predecessor overlaps or is non-finite. (The block-tridiagonal solver itself is
 benchmarked by ``bench/linalg.py``.)
 
-Peer: the first converged Gathering candidate is solved again, alone, by
+With ``--action-mode continuous`` each expansion is instead 48 sampled object-relative pushes
+(:func:`rtg.search.sample_pushes`, the candidates of the continuous variant's beam search) reversed by
+``ReverseSimulator.reverse_pushes``; the results go to ``bench/results/reverse_continuous.json``.
+
+Peer (discrete mode): the first converged Gathering candidate is solved again, alone, by
 ``scipy.optimize.minimize(method="SLSQP")`` on the same constraints with the same exact Jacobian,
 from the same initial guess; the table gives both times and violations.
 
 Usage:
     python bench/reverse.py [--tasks gathering sorting artmanip] [--goals 1] [--batch 8] [--max-iterations 100]
+                            [--action-mode discrete|continuous]
 
 Writes bench/results/reverse.json next to this file.
 """
@@ -36,23 +41,32 @@ from scipy.optimize import minimize
 import rtg
 from rtg.envs import decode_discrete
 from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
+from rtg.search import sample_pushes
+
+CANDIDATES = 48  # per expansion in continuous mode, as in the discrete one
 
 
-def expansion(task: str, goal_seeds: list[int], max_iterations: int) -> dict:
-    """Every action of each goal state ``task.sample_goal_states(1, seed)``, all in one call."""
-    env = rtg.make_env(task, num_envs=1, seed=0)
+def expansion(task: str, goal_seeds: list[int], max_iterations: int, action_mode: str = "discrete") -> dict:
+    """Every action (or 48 sampled pushes) of each goal state ``task.sample_goal_states(1, seed)``, in one call."""
+    env = rtg.make_env(task, num_envs=1, seed=0, action_mode=action_mode)
     goal = torch.cat([env.task.sample_goal_states(1, torch.Generator().manual_seed(g)) for g in goal_seeds])
     rs = ReverseSimulator(env, SQPOptions(max_iterations=max_iterations))
-    states = goal.repeat_interleave(env.num_actions, 0)
-    actions = torch.arange(env.num_actions).repeat(len(goal_seeds))
-    t0 = time.perf_counter()
-    out = rs.reverse(states, actions)
+    per_goal = env.num_actions if action_mode == "discrete" else CANDIDATES
+    states = goal.repeat_interleave(per_goal, 0)
+    if action_mode == "discrete":
+        t0 = time.perf_counter()
+        out = rs.reverse(states, torch.arange(env.num_actions).repeat(len(goal_seeds)))
+    else:
+        body, displacement = sample_pushes(states.shape[0], env, torch.Generator().manual_seed(goal_seeds[0]))
+        t0 = time.perf_counter()
+        out = rs.reverse_pushes(states, body, displacement)
     wall = time.perf_counter() - t0
     conv = out["converged"]
     counts = {name: int((out["status"] == i).sum()) for i, name in enumerate(STATUS)}
     med = lambda t: statistics.median(t.tolist()) if t.numel() else None
     return {
-        "task": task, "goal_seeds": goal_seeds, "candidates": states.shape[0], "wall_s": wall,
+        "task": task, "action_mode": action_mode, "goal_seeds": goal_seeds, "candidates": states.shape[0],
+        "wall_s": wall,
         "wall_s_per_expansion": wall / len(goal_seeds), "ms_per_candidate": 1e3 * wall / states.shape[0], **counts,
         "iterations_median": med(out["iterations"][conv].double()),
         "iterations_max": int(out["iterations"].max()),
@@ -122,15 +136,17 @@ def main() -> None:
     parser.add_argument("--goals", type=int, default=1, help="expansions timed one by one per task")
     parser.add_argument("--batch", type=int, default=8, help="expansions timed together in one call")
     parser.add_argument("--max-iterations", type=int, default=100)
+    parser.add_argument("--action-mode", choices=rtg.envs.ACTION_MODES, default="discrete")
     args = parser.parse_args()
     rows = []
+    print(f"{args.action_mode} actions")
     print(f"{'task':>10} {'goals':>7} {'s / 48':>7} {'ms/cand':>8} {'conv':>5} {'infeas':>6} {'cap':>4} {'saddle':>6} "
           f"{'its med':>7} {'gap med':>9} {'overlap':>7}")
     for task in args.tasks:
-        expansion(task, [10_000], args.max_iterations)  # warm-up, untimed
+        expansion(task, [10_000], args.max_iterations, args.action_mode)  # warm-up, untimed
         runs = [[g] for g in range(args.goals)] + ([list(range(args.batch))] if args.batch > 1 else [])
         for seeds in runs:
-            r = expansion(task, seeds, args.max_iterations)
+            r = expansion(task, seeds, args.max_iterations, args.action_mode)
             rows.append(r)
             gap = "-" if r["gap_median"] is None else f"{r['gap_median']:.1e}"
             its = "-" if r["iterations_median"] is None else f"{r['iterations_median']:.0f}"
@@ -138,17 +154,19 @@ def main() -> None:
             print(f"{task:>10} {goals:>7} {r['wall_s_per_expansion']:>7.2f} {r['ms_per_candidate']:>8.1f} "
                   f"{r['converged']:>5} {r['infeasible']:>6} {r['iteration_cap']:>4} {r['saddle']:>6} {its:>7} {gap:>9} "
                   f"{r['overlapping_predecessors']:>7}", flush=True)
-    peer = slsqp_peer()
-    print(f"single candidate (gathering, action {peer['action']}): ours {peer['ours_s']:.2f} s, violation "
-          f"{peer['ours_violation']:.1e}, {peer['ours_iterations']} its | SLSQP {peer['slsqp_s']:.2f} s, violation "
-          f"{peer['slsqp_violation']:.1e}, {peer['slsqp_iterations']} its ({peer['slsqp_message']}) | "
-          f"SLSQP / ours = {peer['speedup']:.1f}x", flush=True)
-    out = Path(__file__).parent / "results" / "reverse.json"
+    command = (f"python bench/reverse.py --tasks {' '.join(args.tasks)} --goals {args.goals} --batch {args.batch} "
+               f"--max-iterations {args.max_iterations} --action-mode {args.action_mode}")
+    report = {"command": command, "machine": platform.processor() or platform.machine(), "results": rows}
+    name = "reverse.json" if args.action_mode == "discrete" else "reverse_continuous.json"
+    if args.action_mode == "discrete":
+        report["slsqp_peer"] = peer = slsqp_peer()
+        print(f"single candidate (gathering, action {peer['action']}): ours {peer['ours_s']:.2f} s, violation "
+              f"{peer['ours_violation']:.1e}, {peer['ours_iterations']} its | SLSQP {peer['slsqp_s']:.2f} s, violation "
+              f"{peer['slsqp_violation']:.1e}, {peer['slsqp_iterations']} its ({peer['slsqp_message']}) | "
+              f"SLSQP / ours = {peer['speedup']:.1f}x", flush=True)
+    out = Path(__file__).parent / "results" / name
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({"command": f"python bench/reverse.py --goals {args.goals} --batch {args.batch} "
-                                          f"--max-iterations {args.max_iterations}",
-                               "machine": platform.processor() or platform.machine(), "results": rows, "slsqp_peer": peer},
-                              indent=2))
+    out.write_text(json.dumps(report, indent=2))
     print(f"wrote {out}")
 
 

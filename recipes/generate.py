@@ -8,6 +8,8 @@ after an interruption resumes after the last finished round (a larger ``--transi
 extends it). Writes under ``--out``: ``metadata.json`` (config, counts, statistics),
 ``shards/``, ``summary.txt``, ``replay_gap.png`` (the replay-gap histogram, paper Fig. 16) and
 ``trajectory.png`` / ``trajectory.gif`` (the deepest generated chain, played forward into the goal).
+``--action-mode continuous`` generates data for the TD3 variant: each node is expanded into
+``--candidates`` sampled pushes (x, y, Δx, Δy) instead of the 48 discrete actions.
 """
 
 from __future__ import annotations
@@ -33,16 +35,19 @@ def main() -> None:
     parser.add_argument("--patience", type=int, default=1, help="stale depths in a row before a pair stops (1: Algorithm 1)")
     parser.add_argument("--pairs", type=int, default=8, help="pairs searched together in one round")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--action-mode", choices=rtg.envs.ACTION_MODES, default="discrete")
+    parser.add_argument("--candidates", type=int, default=48, help="continuous: sampled pushes per node")
     args = parser.parse_args()
     try:
         meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,
-                                args.gap_tolerance, args.pairs, args.seed, patience=args.patience)
+                                args.gap_tolerance, args.pairs, args.seed, patience=args.patience,
+                                action_mode=args.action_mode, candidates=args.candidates)
     except ValueError as err:
         parser.error(str(err))
     text = summary_table(meta)
     (args.out / "summary.txt").write_text(text)
     print(text)
-    data = load_dataset(args.out, args.task)
+    data = load_dataset(args.out, args.task, args.action_mode)
     save_gap_histogram(data, args.out / "replay_gap.png", args.gap_tolerance)
     env = rtg.make_env(args.task)
     save_chain(env.task, chain(data, args.gap_tolerance), args.out / "trajectory")

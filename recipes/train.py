@@ -13,8 +13,9 @@ random actions) in place of the RTG data, an ablation that asks what data reachi
 ``bc`` and ``cql``: offline on the RTG data, with the gradient steps an online run of
 ``--interactions`` would take and no env interaction. The RTG dataset is loaded from
 ``--dataset`` (default ``data/<task>``) or generated there first.
-``--algo td3`` trains on the continuous push (x, y, Δx, Δy) with ``vanilla``, ``iher`` or
-``random`` (RTG for continuous pushes needs continuous reverse steps, which do not converge yet).
+``--algo td3`` trains on the continuous push (x, y, Δx, Δy) with ``rtg``, ``vanilla``, ``iher`` or
+``random``; its RTG dataset (default ``data/<task>-continuous``) expands each node into sampled
+pushes (paper §5.3; ``recipes/generate.py --action-mode continuous``).
 Evaluation every ``--eval-interval`` interactions runs the greedy policy from a fixed seeded set
 of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<algo>/seed<k>/``
 (``<method>`` alone for ``bc`` and ``cql``):
@@ -47,7 +48,7 @@ from rtg.search.figures import chain
 GAMMA = {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}  # Table 2
 DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # App. D, object shifts in U(±δ)²
 ALGOS = ("dqn", "ddqn", "td3")
-TD3_METHODS = ("vanilla", "iher", "random")  # the others need discrete RTG data or discrete Brownian pushes
+TD3_METHODS = ("rtg", "vanilla", "iher", "random")  # the others need discrete actions (chains, curricula, BC, CQL)
 DATA_METHODS = ("rtg", "random", "rtg_dr", "backplay", "bc", "cql")  # read (or generate) the RTG dataset
 REPLAY_METHODS = ("rtg", "random", "rtg_dr", "bc", "cql", "scripted")  # sample from an offline buffer
 RESET_POOL_METHODS = ("rtg", "random", "rtg_dr", "scripted")  # start half the episodes from the offline states
@@ -88,7 +89,7 @@ class Config:
     terminate_outside: bool = False  # end an episode when an object leaves the workspace (not in the paper)
     curriculum_threshold: float = 0.5  # rcg / backplay: success rate that advances a stage
     curriculum_window: int = 100  # rcg / backplay: finished episodes that rate is taken over
-    dataset: str = ""  # default data/<task>
+    dataset: str = ""  # default data/<task> (data/<task>-continuous for td3)
     dataset_transitions: int = 49_144  # generated when the dataset is missing (scripted: always)
     eval_interval: int = 25_000
     eval_episodes: int = 100
@@ -118,8 +119,7 @@ def parse() -> Config:
         if not ok:
             parser.error(f"--{name.replace('_', '-')} must be one of {allowed}, got {getattr(cfg, name)!r}")
     if cfg.algo == "td3" and cfg.method not in TD3_METHODS:
-        parser.error(f"--algo td3 runs --method {' / '.join(TD3_METHODS)}; {cfg.method!r} needs discrete pushes "
-                     "(continuous reverse steps do not converge yet)")
+        parser.error(f"--algo td3 runs --method {' / '.join(TD3_METHODS)}; {cfg.method!r} needs discrete pushes")
     if not (cfg.priority_alpha >= 0 and 0 <= cfg.priority_beta <= 1 and cfg.max_grad_norm >= 0):
         parser.error("--priority-alpha and --max-grad-norm must be >= 0 and --priority-beta in [0, 1]")
     if (cfg.network != "mlp" or cfg.layer_norm) and (cfg.algo == "td3" or cfg.method in OFFLINE_METHODS):
@@ -159,10 +159,10 @@ def train(cfg: Config) -> Path:
         data = scripted_transitions(cfg.task, cfg.dataset_transitions, seed=cfg.seed)
         dataset_id = {"scripted": cfg.dataset_transitions}
     if cfg.method in DATA_METHODS:
-        path = Path(cfg.dataset or f"data/{cfg.task}")
+        path = Path(cfg.dataset or f"data/{cfg.task}" + "-continuous" * (mode == "continuous"))
         if not (path / "metadata.json").exists():
-            generate_dataset(path, cfg.task, cfg.dataset_transitions, seed=cfg.seed)
-        data = load_dataset(path, cfg.task)
+            generate_dataset(path, cfg.task, cfg.dataset_transitions, seed=cfg.seed, action_mode=mode)
+        data = load_dataset(path, cfg.task, mode)
         dataset_id = {k: read_metadata(path, cfg.task)[k] for k in ("config", "transitions", "rtg_version")}
         if cfg.method == "random":  # the same amount of random-exploration data
             data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed, action_mode=mode)

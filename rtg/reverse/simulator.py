@@ -18,7 +18,7 @@ from rtg.envs.push_env import PushEnv
 from rtg.reverse.sqp import STATUS as SQP_STATUS
 from rtg.reverse.sqp import SQPOptions, StagedProblem, solve_sqp
 from rtg.reverse.trajectory import PushTrajectory
-from rtg.sim import drive_pusher
+from rtg.sim import drive_pusher, pusher_start
 from rtg.sim.scenes import PARKED, overlapping_pairs
 
 __all__ = ["STATUS", "ReverseSimulator"]
@@ -75,25 +75,91 @@ class ReverseSimulator:
         (index into :data:`STATUS`), ``iterations``, ``constraint_violation`` (‖E‖∞) and
         ``controls`` (the tracking controls of the optimised trajectory, ``(h, 3)``); with
         ``diagnostics`` also ``trajectory`` ``(h+1, N, 3)`` and ``violation_history``.
+
+        A continuous action fixes the pusher start in the world, and few such steps converge; the
+        sampled candidates of the continuous variant go through :meth:`reverse_pushes` instead.
         """
+        flat, lead = self._flat(state)
+        if self.env.action_mode == "discrete":
+            action = torch.as_tensor(action).expand(lead).reshape(-1)
+            body, angle = decode_discrete(action, self.sim.num_bodies - 1)
+            direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+            problem = PushTrajectory(self.sim, flat, self.env.push_stride * direction, self.substeps, body=body,
+                                     backend=self.backend)
+            prev, out = self._solve(problem, flat, body, diagnostics)
+            out["replayed_state"], out["push_valid"] = self.env.dynamics.discrete(prev, body, angle)
+        else:
+            action = torch.as_tensor(action, dtype=torch.float64).expand(*lead, 4).reshape(-1, 4)
+            problem = PushTrajectory(self.sim, flat, action[:, 2:], self.substeps, start=action[:, :2],
+                                     backend=self.backend)
+            prev, out = self._solve(problem, flat, None, diagnostics)
+            out["replayed_state"], out["push_valid"] = self.env.dynamics.continuous(prev, action[:, :2], action[:, 2:])
+        return self._result(out, flat, lead)
+
+    def reverse_pushes(self, state: torch.Tensor, body: torch.Tensor, displacement: torch.Tensor,
+                       diagnostics: bool = False) -> TensorDict:
+        """Predecessors of ``state (..., N, 6)`` under object-relative pushes, for a continuous-action env.
+
+        Body ``body`` is pushed by ``displacement (..., 2)`` from where the α rule puts the pusher
+        behind it (:func:`rtg.sim.pusher_start`, as a discrete push does): these are the sampled
+        candidate actions with which the reverse step of the continuous variant discretises the
+        action space (paper §5.3). The pusher start then follows the predecessor, so the SQP is the
+        one of the discrete push, and the output holds, besides what :meth:`reverse` returns,
+        ``action``: the continuous action ``(x, y, Δx, Δy)`` (in the env's action dtype) whose
+        forward replay gave ``replayed_state``. ``push_valid`` is False where that action lies
+        outside the env's action box.
+
+        Args:
+            state: ``(..., N, 6)`` states to find predecessors of.
+            body: ``(...)`` pushed bodies, integers in ``1..N-1`` (body 0 is the pusher).
+            displacement: ``(..., 2)`` pusher displacements, nonzero, each coordinate within
+                ``±env.push_stride``.
+            diagnostics: as in :meth:`reverse`.
+
+        Example:
+            >>> import torch, rtg
+            >>> from rtg.reverse import ReverseSimulator
+            >>> env = rtg.make_env("gathering", seed=0, action_mode="continuous")
+            >>> out = ReverseSimulator(env).reverse_pushes(env.reset()["state"], torch.tensor([1]),
+            ...                                            torch.tensor([[1.5, 0.0]]))
+            >>> out["action"].shape, out["action"].dtype
+            (torch.Size([1, 4]), torch.float32)
+        """
+        if self.env.action_mode != "continuous":
+            raise ValueError("reverse_pushes needs a continuous-action env (action_mode='continuous'); "
+                             "a discrete env reverses its own actions with reverse()")
+        flat, lead = self._flat(state)
+        n = self.sim.num_bodies
+        body = torch.as_tensor(body)
+        if body.dtype.is_floating_point or body.dtype == torch.bool or ((body < 1) | (body >= n)).any():
+            raise ValueError(f"body must hold integers in 1..{n - 1}, got {body.unique().tolist()}")
+        body = body.expand(lead).reshape(-1)
+        displacement = torch.as_tensor(displacement, dtype=torch.float64).expand(*lead, 2).reshape(-1, 2)
+        stride = self.env.push_stride
+        if not torch.isfinite(displacement).all() or (displacement.abs() > stride).any() or (
+                displacement.norm(dim=-1) == 0).any():
+            raise ValueError(f"displacement must be nonzero with coordinates within ±{stride} (env.push_stride)")
+        problem = PushTrajectory(self.sim, flat, displacement, self.substeps, body=body, backend=self.backend)
+        prev, out = self._solve(problem, flat, body, diagnostics)
+        start = pusher_start(self.sim, prev, body, problem.direction)
+        action = torch.cat([start, displacement], -1).to(self.env.action_spec.dtype)
+        box = self.env.action_spec_unbatched.space
+        inside = ((action >= box.low) & (action <= box.high)).all(-1)
+        replay = action.double()  # the stored action, exactly as env.step reads it
+        out["replayed_state"], valid = self.env.dynamics.continuous(prev, replay[:, :2], replay[:, 2:])
+        out["push_valid"], out["action"] = valid & inside, action
+        return self._result(out, flat, lead)
+
+    def _flat(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
         state = torch.as_tensor(state).to(torch.float64)
         n = self.sim.num_bodies
         if state.shape[-2:] != (n, 6):
             raise ValueError(f"state must have shape (..., {n}, 6), got {tuple(state.shape)}")
-        lead = state.shape[:-2]
-        flat = state.reshape(-1, n, 6)
-        discrete = self.env.action_mode == "discrete"
-        if discrete:
-            action = torch.as_tensor(action).expand(lead).reshape(-1)
-            body, angle = decode_discrete(action, n - 1)
-            direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
-            disp = self.env.push_stride * direction
-            problem = PushTrajectory(self.sim, flat, disp, self.substeps, body=body, backend=self.backend)
-        else:
-            action = torch.as_tensor(action, dtype=torch.float64).expand(*lead, 4).reshape(-1, 4)
-            body, disp = None, action[:, 2:]
-            problem = PushTrajectory(self.sim, flat, disp, self.substeps, start=action[:, :2],
-                                     backend=self.backend)
+        return state.reshape(-1, n, 6), state.shape[:-2]
+
+    def _solve(self, problem: PushTrajectory, flat: torch.Tensor, body: torch.Tensor | None, diagnostics: bool
+               ) -> tuple[torch.Tensor, dict]:
+        """The SQP from the initial guess: the predecessor states ``(B, N, 6)`` and the solver's outputs."""
         v0, plausible = self._initial_guess(problem, flat, body)
         gradient = self.objective_gradient(problem)
         staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, gradient,
@@ -103,25 +169,24 @@ class ReverseSimulator:
         rows = (status == STATUS.index("converged")).nonzero().squeeze(-1)
         if rows.numel():
             status[rows[self._at_saddle(problem, result.v[rows], rows)]] = STATUS.index("saddle")
-        converged = status == STATUS.index("converged")
         p = problem.poses(result.v)
         prev = torch.zeros_like(flat)
         prev[:, :, :3] = p[:, 0]
         prev[:, 0, :3] = torch.tensor([*PARKED, 0.0], dtype=prev.dtype)
-        replayed, push_valid = self._replay(prev, action, discrete)
-        gap = (replayed[:, 1:, :2] - flat[:, 1:, :2]).norm(dim=-1).mean(-1)
-        out = {
-            "prev_state": prev, "replayed_state": replayed, "push_valid": push_valid, "gap": gap,
-            "converged": converged,
-            "status": status, "iterations": result.iterations, "constraint_violation": result.violation,
-            "controls": self._controls(problem, result.v),
-        }
+        out = {"prev_state": prev, "converged": status == STATUS.index("converged"), "status": status,
+               "iterations": result.iterations, "constraint_violation": result.violation,
+               "controls": self._controls(problem, result.v)}
         if diagnostics:
             out["trajectory"] = p
-            hist = torch.stack(result.history, -1) if result.history else result.violation[:, None]
-            out["violation_history"] = hist
-        return TensorDict(out, batch_size=[flat.shape[0]]).reshape(*lead) if lead else TensorDict(
-            {k: v[0] for k, v in out.items()}, batch_size=[])
+            out["violation_history"] = torch.stack(result.history, -1) if result.history else result.violation[:, None]
+        return prev, out
+
+    @staticmethod
+    def _result(out: dict, flat: torch.Tensor, lead: torch.Size) -> TensorDict:
+        out["gap"] = (out["replayed_state"][:, 1:, :2] - flat[:, 1:, :2]).norm(dim=-1).mean(-1)
+        if lead:
+            return TensorDict(out, batch_size=[flat.shape[0]]).reshape(*lead)
+        return TensorDict({k: v[0] for k, v in out.items()}, batch_size=[])
 
     @staticmethod
     def _at_saddle(problem: PushTrajectory, v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -144,13 +209,6 @@ class ReverseSimulator:
         gradient[:, 0, 3:3 * n] = self.objective_weight * torch.cat(
             [problem.direction, torch.zeros_like(problem.direction[:, :1])], -1).repeat(1, n - 1)
         return gradient
-
-    def _replay(self, prev, action, discrete):
-        """The env's own push from ``prev``: decoded exactly as ``PushEnv._step`` decodes it."""
-        dyn = self.env.dynamics
-        if discrete:
-            return dyn.discrete(prev, *decode_discrete(action, self.sim.num_bodies - 1))
-        return dyn.continuous(prev, action[:, :2], action[:, 2:])
 
     def _controls(self, problem: PushTrajectory, v: torch.Tensor) -> torch.Tensor:
         B, h, N = v.shape[0], problem.h, problem.bodies

@@ -9,6 +9,10 @@ predecessors (converged, and replay within ``gap_tolerance`` of the node) are ra
 become its next active nodes (two candidates within ``gap_tolerance`` of each other, typically the
 same pushes in another order, count once). A pair stops at ``depth`` or when its best rank
 improves by less than ``min_improvement`` (line 16), so the best rank it keeps never gets worse.
+In a continuous-action env (the TD3 variant, paper §5.3) each node is expanded into ``candidates``
+sampled object-relative pushes (:func:`sample_pushes`, reversed by
+:meth:`~rtg.reverse.ReverseSimulator.reverse_pushes`), a sampled discretisation of the action space,
+and the transitions store the continuous action ``(x, y, Δx, Δy)`` that replays each.
 As in Algorithm 1 the best rank starts at infinity, so every pair expands its goal at least once,
 even when no single push brings its state closer to the target. ``patience`` > 1 lets a pair go
 on through that many depths without enough improvement (it keeps expanding its current top nodes;
@@ -18,6 +22,7 @@ pairs, patience 3 left the median closure unchanged for 2.3× the transitions.)
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -27,7 +32,7 @@ from tensordict import TensorDict
 from rtg.envs.push_env import PushEnv
 from rtg.reverse import ReverseSimulator
 
-__all__ = ["SearchStats", "beam_search", "rank", "transitions"]
+__all__ = ["SearchStats", "beam_search", "rank", "sample_pushes", "transitions"]
 
 
 def rank(state: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -59,11 +64,37 @@ def transitions(env: PushEnv, state: torch.Tensor, action: torch.Tensor, next_st
     }, batch_size=[state.shape[0]])
 
 
+def sample_pushes(count: int, env: PushEnv, generator: torch.Generator, travel: tuple[float, float] = (0.5, 1.0)
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``count`` random object-relative pushes: a uniform object, a uniform direction, and a length
+    uniform in ``travel`` (fractions of ``env.push_stride``), so every displacement lies in the
+    continuous action box.
+
+    Returns:
+        ``(body (count,), displacement (count, 2))``: body indices (1 = the first object) and
+        float64 displacements, as :meth:`~rtg.reverse.ReverseSimulator.reverse_pushes` takes them.
+
+    Example:
+        >>> import torch, rtg
+        >>> env = rtg.make_env("gathering", seed=0, action_mode="continuous")
+        >>> body, disp = sample_pushes(5, env, torch.Generator().manual_seed(0))
+        >>> body.shape, disp.shape, bool((disp.norm(dim=-1) <= env.push_stride).all())
+        (torch.Size([5]), torch.Size([5, 2]), True)
+    """
+    low, high = travel
+    if not 0 < low <= high <= 1:
+        raise ValueError(f"travel must be (low, high) with 0 < low <= high <= 1, got {travel!r}")
+    body = torch.randint(1, env.task.num_objects + 1, (count,), generator=generator)
+    angle = 2 * math.pi * torch.rand(count, generator=generator, dtype=torch.float64)
+    length = env.push_stride * (low + (high - low) * torch.rand(count, generator=generator, dtype=torch.float64))
+    return body, length[:, None] * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+
+
 @dataclass
 class SearchStats:
     """What a search did: counts per depth, how far the beams got, solver effort and wall time."""
 
-    expansions: int = 0  # nodes expanded (each into every action)
+    expansions: int = 0  # nodes expanded (each into every action, or into sampled candidates)
     candidates: int = 0  # reverse-simulator candidates
     wall_s: float = 0.0
     reverse_s: float = 0.0  # inside ReverseSimulator.reverse
@@ -108,11 +139,14 @@ def beam_search(
     max_candidates: int = 384,
     return_stats: bool = False,
     progress=None,
+    candidates: int = 48,
+    generator: torch.Generator | None = None,
 ) -> TensorDict | tuple[TensorDict, SearchStats]:
     """Algorithm 1 for the pairs ``(goal_states[p], target_states[p])``, all pairs at once.
 
     Args:
-        env: the discrete-action :class:`~rtg.envs.PushEnv` whose pushes are reversed.
+        env: the :class:`~rtg.envs.PushEnv` whose pushes are reversed (discrete: every action
+            of every node; continuous: ``candidates`` sampled pushes per node).
         goal_states: ``(P, N, 6)`` states with reward 1 (s_T).
         target_states: ``(P, N, 6)`` initial states to search towards (s0*).
         breadth: B, distinct nodes kept per pair and depth (>= 1).
@@ -126,6 +160,8 @@ def beam_search(
         max_candidates: candidates per reverse call (bounds memory; results agree to round-off).
         return_stats: also return a :class:`SearchStats`.
         progress: optional callable ``progress(transitions_added)`` called after each reverse call.
+        candidates: continuous env only: sampled pushes per node (>= 1).
+        generator: continuous env only: draws the sampled pushes (default: seeded with 0).
 
     Returns:
         The transitions (see :func:`transitions`) plus ``depth`` (reverse steps from the goal,
@@ -144,10 +180,8 @@ def beam_search(
         >>> data.batch_size[0] > 0 and bool(data["next", "reward"].any())
         True
     """
-    if env.action_mode != "discrete":
-        raise ValueError("beam_search expands every discrete action; make the env with action_mode='discrete'")
     for name, value, low in (("breadth", breadth, 1), ("depth", depth, 1), ("patience", patience, 1),
-                              ("max_candidates", max_candidates, 1)):
+                              ("max_candidates", max_candidates, 1), ("candidates", candidates, 1)):
         if not isinstance(value, int) or value < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
     if min_improvement < 0 or gap_tolerance <= 0:
@@ -164,7 +198,9 @@ def beam_search(
     stats = SearchStats()
     t_start = time.perf_counter()
     pairs = goal_states.shape[0]
-    actions = env.num_actions
+    continuous = env.action_mode == "continuous"
+    actions = candidates if continuous else env.num_actions
+    generator = generator or torch.Generator().manual_seed(0)
     nodes, node_pair = goal_states.clone(), torch.arange(pairs)
     node_transition = torch.full((pairs,), -1)  # index in the output of the transition leading to each node
     stats.initial_rank = rank(goal_states, target_states).tolist()
@@ -179,16 +215,25 @@ def beam_search(
         states = nodes.repeat_interleave(actions, 0)
         pair = node_pair.repeat_interleave(actions, 0)
         parent = node_transition.repeat_interleave(actions, 0)
-        action = torch.arange(actions).repeat(nodes.shape[0])
+        if continuous:
+            body, displacement = sample_pushes(states.shape[0], env, generator)
+        else:
+            action = torch.arange(actions).repeat(nodes.shape[0])
         result = []
         for lo in range(0, states.shape[0], max_candidates):
+            chunk = slice(lo, lo + max_candidates)
             t0 = time.perf_counter()
-            r = reverse.reverse(states[lo:lo + max_candidates], action[lo:lo + max_candidates])
+            if continuous:
+                r = reverse.reverse_pushes(states[chunk], body[chunk], displacement[chunk])
+            else:
+                r = reverse.reverse(states[chunk], action[chunk])
             stats.reverse_s += time.perf_counter() - t0
             result.append(r.exclude("controls"))
             if progress is not None:
                 progress(0)
         res = torch.cat(result)
+        if continuous:
+            action = res["action"]
         stats.expansions += nodes.shape[0]
         stats.candidates += states.shape[0]
         stats.iterations += res["iterations"].tolist()
@@ -228,6 +273,6 @@ def beam_search(
     best[never_kept] = torch.tensor(stats.initial_rank, dtype=torch.float64)[never_kept]
     stats.best_rank, stats.depth_reached = best.tolist(), reached.tolist()
     stats.wall_s = time.perf_counter() - t_start
-    data = torch.cat(out) if out else transitions(env, goal_states[:0], torch.zeros(0, dtype=torch.long),
-                                                  goal_states[:0])
+    no_action = env.action_spec_unbatched.zero()[None][:0]
+    data = torch.cat(out) if out else transitions(env, goal_states[:0], no_action, goal_states[:0])
     return (data, stats) if return_stats else data

@@ -55,12 +55,12 @@ def write_metadata(path: str | Path, metadata: dict) -> None:
     tmp.replace(path / "metadata.json")
 
 
-def read_metadata(path: str | Path, task: str | None = None) -> dict:
-    """The metadata of the dataset at ``path``, checked against ``task`` and the format version.
+def read_metadata(path: str | Path, task: str | None = None, action_mode: str | None = None) -> dict:
+    """The metadata of the dataset at ``path``, checked against ``task``, ``action_mode`` and the format version.
 
     Raises:
         FileNotFoundError: if ``path`` holds no dataset.
-        ValueError: if the dataset was built for another task or in another format version.
+        ValueError: if the dataset was built for another task or action mode, or in another format version.
     """
     file = Path(path) / "metadata.json"
     if not file.is_file():
@@ -71,15 +71,20 @@ def read_metadata(path: str | Path, task: str | None = None) -> dict:
         raise ValueError(f"dataset at {path} has format version {version!r}; this rtg reads version {FORMAT_VERSION}")
     if task is not None and meta.get("task") != task:
         raise ValueError(f"dataset at {path} was generated for task {meta.get('task')!r}, not {task!r}")
+    mode = meta.get("config", {}).get("action_mode", "discrete")  # (datasets older than action_mode are discrete)
+    if action_mode is not None and mode != action_mode:
+        raise ValueError(f"dataset at {path} holds {mode} actions, not {action_mode} ones; generate one with "
+                         f"action_mode={action_mode!r}")
     return meta
 
 
-def load_dataset(path: str | Path, task: str | None = None) -> TensorDict:
+def load_dataset(path: str | Path, task: str | None = None, action_mode: str | None = None) -> TensorDict:
     """All transitions of the dataset at ``path`` as one TensorDict (see :func:`rtg.search.beam_search`).
 
     Args:
         path: the dataset directory (``recipes/generate.py --out``).
         task: if given, the task the dataset must have been generated for.
+        action_mode: if given, the env action mode (``"discrete"`` or ``"continuous"``) it must hold.
 
     Example:
         >>> import tempfile, torch, rtg
@@ -94,7 +99,7 @@ def load_dataset(path: str | Path, task: str | None = None) -> TensorDict:
         >>> load_dataset(out, task="gathering").batch_size == data.batch_size
         True
     """
-    read_metadata(path, task)
+    read_metadata(path, task, action_mode)
     shards = finished_shards(path)
     if not shards:
         raise ValueError(f"dataset at {path} has no finished shards")

@@ -23,7 +23,8 @@ __all__ = ["branching", "generate_dataset", "summary_table"]
 
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 4,
                      depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = 0.02, pairs: int = 8,
-                     seed: int = 0, progress: bool = True, patience: int = 1) -> dict:
+                     seed: int = 0, progress: bool = True, patience: int = 1, action_mode: str = "discrete",
+                     candidates: int = 48) -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
 
     Args:
@@ -35,19 +36,28 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         pairs: pairs searched together in one round (>= 1).
         seed: base seed of the rounds.
         progress: show a progress bar (transitions, rate, ETA).
+        action_mode: ``"discrete"`` (every action of every node) or ``"continuous"`` (the TD3
+            variant: ``candidates`` sampled pushes per node, see :func:`rtg.search.beam_search`).
+        candidates: continuous only: sampled pushes per node.
 
     Raises:
         ValueError: if ``out`` holds a dataset of another task or made with other settings.
     """
-    for name, value in (("transitions", transitions), ("breadth", breadth), ("depth", depth), ("pairs", pairs)):
+    for name, value in (("transitions", transitions), ("breadth", breadth), ("depth", depth), ("pairs", pairs),
+                        ("candidates", candidates)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if action_mode not in rtg.envs.ACTION_MODES:
+        raise ValueError(f"action_mode must be one of {rtg.envs.ACTION_MODES}, got {action_mode!r}")
     out = Path(out)
     config = {"task": task, "breadth": breadth, "depth": depth, "min_improvement": min_improvement,
-              "gap_tolerance": gap_tolerance, "patience": patience, "pairs": pairs, "seed": seed}
+              "gap_tolerance": gap_tolerance, "patience": patience, "pairs": pairs, "seed": seed,
+              "action_mode": action_mode}
+    if action_mode == "continuous":
+        config["candidates"] = candidates
     if (out / "metadata.json").exists():
         meta = read_metadata(out, task)
-        if meta["config"] != config:
+        if {"action_mode": "discrete"} | meta["config"] != config:  # (datasets older than action_mode are discrete)
             raise ValueError(f"{out} was generated with other settings {meta['config']}, not {config}")
     else:
         meta = {"task": task, "rtg_version": rtg.__version__, "config": config, "rounds": []}
@@ -55,7 +65,7 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     done = [i for i in finished_shards(out) if i in rounds]
     rounds = {i: rounds[i] for i in done}
     total = sum(r["transitions"] for r in rounds.values())
-    env = rtg.make_env(task, seed=seed)
+    env = rtg.make_env(task, seed=seed, action_mode=action_mode)
     bar = tqdm(total=transitions, initial=min(total, transitions), unit="tr", dynamic_ncols=True, mininterval=2.0,
                disable=not progress)
     r = max(done, default=-1) + 1
@@ -66,7 +76,7 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         bar.set_description(f"round {r}")
         data, stats = beam_search(env, goals, targets, breadth=breadth, depth=depth, min_improvement=min_improvement,
                                   gap_tolerance=gap_tolerance, patience=patience, return_stats=True,
-                                  progress=bar.update)
+                                  progress=bar.update, candidates=candidates, generator=gen)
         write_shard(out, r, data)
         rounds[r] = {
             "round": r, "transitions": data.batch_size[0], "expansions": stats.expansions,
@@ -85,7 +95,7 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         r += 1
     bar.close()
     meta["rounds"] = [rounds[i] for i in sorted(rounds)]
-    meta = _summarise(meta, load_dataset(out, task), gap_tolerance)
+    meta = _summarise(meta, load_dataset(out, task, action_mode), gap_tolerance)
     write_metadata(out, meta)
     return meta
 
@@ -117,7 +127,7 @@ def _summarise(meta: dict, data=None, gap_tolerance: float = 0.02) -> dict:
 def branching(data, gap_tolerance: float = 0.02) -> dict:
     """What the search found below each expanded node (goals excluded), averaged over the nodes.
 
-    ``stored``: transitions kept per node (of its 48 candidates, those with a collision-free
+    ``stored``: transitions kept per node (of its candidates, those with a collision-free
     predecessor and pusher start); ``genuine``: of these, predecessors that converged and replay
     within ``gap_tolerance`` (the ones the beam may expand); ``improving``: genuine predecessors
     ranked closer to the target than the node; ``without_improving``: the fraction of nodes with
@@ -161,6 +171,13 @@ def _quantiles(values) -> dict:
     return {f"q{int(q * 100)}": float(x) for q, x in zip(qs, v.quantile(torch.tensor(qs, dtype=torch.float64)))}
 
 
+def _per_node(meta: dict) -> str:
+    config = meta["config"]
+    if config.get("action_mode") == "continuous":
+        return f"{config['candidates']} sampled pushes"
+    return f"{rtg.make_env(meta['task']).num_actions} actions"
+
+
 def summary_table(meta: dict) -> str:
     q = meta["closed_fraction_quantiles"]
     g = meta.get("replay_gap_quantiles_converged", {})
@@ -168,7 +185,7 @@ def summary_table(meta: dict) -> str:
         ("task", meta["task"]), ("transitions", meta["transitions"]), ("pairs searched", meta["pairs"]),
         ("nodes expanded", meta["expansions"]), ("wall time", f"{meta['wall_s']:.0f} s"),
         ("transitions / s", f"{meta['transitions_per_s']:.1f}"),
-        ("wall s per expansion (48 actions)", f"{meta['wall_s_per_expansion']:.2f}"),
+        (f"wall s per expansion ({_per_node(meta)})", f"{meta['wall_s_per_expansion']:.2f}"),
         ("ending in the goal (reward 1)", f"{meta.get('reward_fraction', float('nan')):.1%}"),
         ("converged candidates", f"{meta.get('converged_fraction', float('nan')):.1%}"),
         ("closed fraction of r(s_T): q25 / median / q75", f"{q.get('q25', 0):.2f} / {q.get('q50', 0):.2f} / "

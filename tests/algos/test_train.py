@@ -118,9 +118,12 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     # a tiny RTG dataset for the rtg method
     from rtg.search import generate_dataset
     generate_dataset(tmp_path / "data", "gathering", transitions=50, breadth=1, depth=1, pairs=1, progress=False)
-    runs = [("ddqn", m) for m in rtg.algos.METHODS] + [("dqn", "vanilla"), ("td3", "vanilla"), ("td3", "random")]
+    generate_dataset(tmp_path / "data-continuous", "gathering", transitions=20, breadth=1, depth=1, pairs=1,
+                     progress=False, action_mode="continuous", candidates=24)
+    runs = [("ddqn", m) for m in rtg.algos.METHODS] + [("dqn", "vanilla")] + [("td3", m) for m in recipe.TD3_METHODS]
     for algo, method in runs:
-        run = _run(recipe, tmp_path / "full", method, 800, tmp_path / "data", algo=algo)
+        data = tmp_path / ("data-continuous" if algo == "td3" else "data")
+        run = _run(recipe, tmp_path / "full", method, 800, data, algo=algo)
         assert run.parent.name == (method if method in recipe.OFFLINE_METHODS else f"{method}-{algo}")
         rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
         assert [r["budget"] for r in rows] == [400, 800]

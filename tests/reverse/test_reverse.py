@@ -1,5 +1,6 @@
 """The reverse simulator: constraints against the forward simulator, finite differences, replay."""
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -108,6 +109,47 @@ def test_reversing_a_forward_push_recovers_a_predecessor_that_replays_exactly():
             td["action"] = torch.tensor([0])
             assert torch.equal(env.step(td)["next", "state"], out["replayed_state"])
         assert recovered >= least, (physics, backend, recovered)
+
+
+def test_a_sampled_push_is_reversed_as_the_discrete_push_and_its_action_replays_exactly():
+    # the α-rule push of a discrete action is the continuous sampled push of the same displacement
+    env, s0, s1 = _isolated_push(action=5, seed=3)  # object 1 pushed along 5π/4
+    cont = rtg.make_env("gathering", num_envs=1, seed=0, action_mode="continuous")
+    rs = ReverseSimulator(cont)
+    _, angle = decode_discrete(torch.tensor([5]), 6)
+    disp = 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    out = rs.reverse_pushes(s1, torch.tensor([1]), disp)
+    discrete = ReverseSimulator(env).reverse(s1, torch.tensor([5]))
+    assert bool(out["converged"][0]) and bool(discrete["converged"][0])
+    assert torch.allclose(out["prev_state"], discrete["prev_state"], atol=1e-9)
+    assert float(out["gap"][0]) < 1e-6
+    td = cont.reset(TensorDict({"state": out["prev_state"]}, [1]), set_state=True)
+    td["action"] = out["action"]
+    assert torch.equal(cont.step(td)["next", "state"], out["replayed_state"])
+    # oblique pushes of other lengths in free space, 3 displacements × 5 start poses in one call; the solver is
+    # local, and 10 of the 15 converge (the misses are pushes that turn the square by 0.3-0.5 rad)
+    disp = torch.tensor([[0.9, -0.7], [1.5, 0.3], [-1.0, 1.2]], dtype=f64).repeat_interleave(5, 0)
+    s0 = torch.cat([_isolated_push(seed=seed)[1] for seed in range(1, 6)]).repeat(3, 1, 1)
+    stepper = rtg.make_env("gathering", num_envs=15, seed=0, action_mode="continuous")
+    td = stepper.reset(TensorDict({"state": s0}, [15]), set_state=True)
+    start = pusher_start(stepper.sim, s0, torch.ones(15, dtype=torch.long), disp / disp.norm(dim=-1, keepdim=True))
+    td["action"] = torch.cat([start, disp], -1).float()
+    out = ReverseSimulator(stepper).reverse_pushes(stepper.step(td)["next", "state"], torch.ones(15, dtype=torch.long),
+                                                   disp)
+    assert int(out["converged"].sum()) >= 9 and (out["gap"][out["converged"]] < 1e-6).all()
+    assert not stepper.task.overlaps(out["prev_state"]).any()
+
+
+def test_reverse_pushes_names_bad_arguments():
+    cont = rtg.make_env("gathering", num_envs=1, seed=0, action_mode="continuous")
+    s = cont.task.sample_goal_states(1)
+    rs = ReverseSimulator(cont)
+    for body, disp, match in ((0, [1.0, 0.0], "body"), (1, [2.5, 0.0], "displacement"),
+                              (1, [0.0, 0.0], "displacement")):
+        with pytest.raises(ValueError, match=match):
+            rs.reverse_pushes(s, torch.tensor([body]), torch.tensor([disp]))
+    with pytest.raises(ValueError, match="continuous-action env"):
+        ReverseSimulator(rtg.make_env("gathering", seed=0)).reverse_pushes(s, torch.tensor([1]), torch.tensor([[1.0, 0.0]]))
 
 
 def test_an_object_boxed_in_behind_is_infeasible_and_never_overlaps():

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 
 import rtg
 from rtg.search import (beam_search, branching, generate_dataset, load_dataset, pushes_to_goal, rank,
-                        return_lower_bound)
+                        return_lower_bound, sample_pushes)
 
 SMALL = dict(breadth=2, depth=2)
 
@@ -37,6 +37,42 @@ def test_every_stored_transition_is_what_env_step_gives(search):
     assert torch.equal(data["next", "reward"][:, 0].bool(), env.task.reward(data["next", "state"]))
     assert not env.task.overlaps(data["state"]).any() and torch.isfinite(data["state"]).all()
     assert data["next", "reward"].any()  # depth-1 candidates that replay into the goal
+
+
+def test_a_continuous_search_stores_sampled_pushes_that_env_step_replays_exactly():
+    env = rtg.make_env("gathering", seed=0, action_mode="continuous")
+    g = torch.Generator().manual_seed(0)
+    goals, targets = env.task.sample_goal_states(2, g), env.task.sample_initial_states(2, g)
+    data, stats = beam_search(env, goals, targets, breadth=2, depth=2, candidates=24, return_stats=True,
+                              generator=torch.Generator().manual_seed(1))
+    n = data.batch_size[0]
+    assert n > 24 and stats.candidates % 24 == 0 and data["action"].dtype == torch.float32
+    box = env.action_spec_unbatched.space
+    assert ((data["action"] >= box.low) & (data["action"] <= box.high)).all()
+    stepper = rtg.make_env("gathering", num_envs=n, seed=0, action_mode="continuous")
+    td = stepper.reset(TensorDict({"state": data["state"]}, [n]), set_state=True)
+    td["action"] = data["action"]
+    nxt = stepper.step(td)["next"]
+    assert torch.equal(nxt["state"], data["next", "state"])
+    assert torch.equal(nxt["reward"], data["next", "reward"]) and data["next", "reward"].any()
+    good = (data["parent"] >= 0) & data["converged"] & (data["gap"] <= 0.02)
+    assert good.any()  # the chain holds below depth 1 too
+    again = beam_search(env, goals, targets, breadth=2, depth=1, candidates=24,
+                        generator=torch.Generator().manual_seed(1))
+    assert (again == data[data["depth"] == 1]).all()  # seeded: the same candidates, the same transitions
+
+
+def test_sampled_pushes_follow_their_distribution_and_bad_travel_is_named():
+    env = rtg.make_env("gathering", seed=0, action_mode="continuous")
+    body, disp = sample_pushes(20_000, env, torch.Generator().manual_seed(0))
+    counts = torch.bincount(body, minlength=7)[1:].double()
+    assert counts.min() > 0.9 * 20_000 / 6 and body.min() >= 1  # uniform over the six objects
+    length = disp.norm(dim=-1) / env.push_stride
+    assert 0.5 <= float(length.min()) and float(length.max()) <= 1.0 and abs(float(length.mean()) - 0.75) < 0.01
+    angle = torch.atan2(disp[:, 1], disp[:, 0])
+    assert abs(float(torch.cos(angle).mean())) < 0.03 and abs(float(torch.sin(angle).mean())) < 0.03
+    with pytest.raises(ValueError, match="travel"):
+        sample_pushes(1, env, torch.Generator(), travel=(0.0, 1.0))
 
 
 def test_kept_ranks_never_get_worse_and_chains_hold(search):
@@ -133,6 +169,8 @@ def test_resuming_gives_the_uninterrupted_dataset_and_wrong_task_is_refused(tmp_
     assert (a == b).all() and resumed["transitions"] == whole["transitions"] == a.batch_size[0]
     with pytest.raises(ValueError, match="sorting"):
         load_dataset(tmp_path / "whole", task="sorting")
+    with pytest.raises(ValueError, match="discrete actions, not continuous"):
+        load_dataset(tmp_path / "whole", action_mode="continuous")
     meta = json.loads((tmp_path / "whole" / "metadata.json").read_text())
     meta["format_version"] = 0
     (tmp_path / "whole" / "metadata.json").write_text(json.dumps(meta))
