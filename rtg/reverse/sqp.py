@@ -38,13 +38,15 @@ class SQPOptions:
 
     Args:
         max_iterations: iteration cap (reported as status ``"iteration_cap"``).
-        tolerance: converged when ``‖E‖∞ <= tolerance``.
+        tolerance: converged when ``‖E‖∞ <= tolerance``, or when the iteration stalls (see
+            ``stall_iterations``) with ``‖E‖₁ <= feasibility_bound``: stiff rows (hinges) stop
+            improving at their rounding floor, which can lie above ``tolerance``.
         feasibility_bound: ε_c of the feasibility safeguard.
         max_step: largest change of any stage variable in one iteration (a trust region that keeps
             the contact linearisation valid).
         max_line_search: step halvings before a line search fails.
         stall_iterations: a problem whose ‖E‖₁ has not dropped by 10 % in this many iterations, or
-            whose line search failed 3 times in a row, is declared infeasible.
+            whose line search failed 3 times in a row, is declared infeasible (converged if ‖E‖₁ ≤ ε_c).
         damping: initial proximal weight ρ of the primal block (see the module notes); it shrinks
             after full steps and grows after rejected ones, within ``damping_range``.
         damping_range: bounds of ρ.
@@ -144,7 +146,9 @@ def solve_sqp(problem: StagedProblem, v0: torch.Tensor, options: SQPOptions = SQ
         since_best[idx] = torch.where(improved, 0, since_best[idx] + 1)
         stalled = ((failures[idx] >= 3) | (since_best[idx] >= options.stall_iterations)) & (
             violation[idx] > options.tolerance)
-        status[idx[stalled]] = STATUS.index("infeasible")
+        # stalled within ε_c: the rounding floor of stiff rows (ArtManip's hinges sit at ~1e-9), not infeasibility
+        at_floor = c1 <= options.feasibility_bound
+        status[idx[stalled]] = torch.where(at_floor[stalled], STATUS.index("converged"), STATUS.index("infeasible"))
         running[idx[stalled]] = False
     done = running & (violation <= options.tolerance)
     status[done] = STATUS.index("converged")

@@ -206,6 +206,20 @@ def test_a_nearly_feasible_start_converges_at_once():
     assert STATUS[int(result.status[0])] == "converged" and int(result.iterations[0]) <= 3
 
 
+def test_a_chain_push_that_stalls_at_the_rounding_floor_of_its_hinges_is_converged():
+    # ArtManip goal seed 1, actions 9 and 37: ‖E‖∞ stops at ~2e-9 (the stiff hinge rows' rounding floor, above the
+    # 1e-9 tolerance) and the iteration stalls there; within ε_c that is a solution, and the replay confirms it
+    env = rtg.make_env("artmanip", num_envs=2, seed=0)
+    goal = env.task.sample_goal_states(1, torch.Generator().manual_seed(1)).expand(2, -1, -1)
+    out = ReverseSimulator(env).reverse(goal, torch.tensor([9, 37]))
+    assert out["converged"].all() and (out["constraint_violation"] <= SQPOptions().feasibility_bound).all()
+    assert (out["constraint_violation"] > SQPOptions().tolerance).any()  # the floor case, not the plain one
+    assert (out["gap"] < 1e-3).all() and not env.task.overlaps(out["prev_state"]).any()
+    td = env.reset(TensorDict({"state": out["prev_state"]}, [2]), set_state=True)
+    td["action"] = torch.tensor([9, 37])
+    assert torch.equal(env.step(td)["next", "state"], out["replayed_state"])
+
+
 def test_the_shooting_guess_of_a_push_in_free_space_is_the_forward_push():
     # object 1 (the unit square) turns while it is pushed; shooting again from the corrected start
     # angle lands on the given end pose, so the guess satisfies every constraint of the push
