@@ -37,11 +37,14 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--action-mode", choices=rtg.envs.ACTION_MODES, default="discrete")
     parser.add_argument("--candidates", type=int, default=48, help="continuous: sampled pushes per node")
+    parser.add_argument("--require-converged", action=argparse.BooleanOptionalAction, default=True,
+                        help="expand only converged candidates (--no-require-converged: the replay gap alone decides)")
     args = parser.parse_args()
     try:
         meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,
                                 args.gap_tolerance, args.pairs, args.seed, patience=args.patience,
-                                action_mode=args.action_mode, candidates=args.candidates)
+                                action_mode=args.action_mode, candidates=args.candidates,
+                                require_converged=args.require_converged)
     except ValueError as err:
         parser.error(str(err))
     text = summary_table(meta)

@@ -1,7 +1,7 @@
 """Offline baselines on the RTG data (paper Table 1): behaviour cloning and discrete CQL.
 
 Neither touches the env while training. BC fits the actions of the *demonstrations*, the RTG
-transitions that lie on a chain into the goal (converged, replay within the gap tolerance: each
+transitions that lie on a chain into the goal (:func:`rtg.search.genuine` rows: each
 such transition's successor is a kept beam node, whose own transition is again one of them); CQL
 (Kumar et al., 2020) learns from every RTG transition with TorchRL's ``DiscreteCQLLoss``.
 """
@@ -18,19 +18,20 @@ from torchrl.objectives import DiscreteCQLLoss, HardUpdate, ValueEstimators
 
 from rtg.algos.dqn import DQNAgent, q_network
 from rtg.envs.push_env import PushEnv
+from rtg.search.beam import genuine
 
 __all__ = ["BCAgent", "demonstrations", "make_bc", "make_cql"]
 
 
 def demonstrations(data: TensorDict, gap_tolerance: float = 0.02) -> TensorDict:
-    """The rows of an RTG dataset that lie on a chain into the goal (converged, gap within tolerance).
+    """The rows of an RTG dataset that lie on a chain into the goal (:func:`rtg.search.genuine`).
 
     Raises:
         ValueError: if there is none.
     """
-    good = data["converged"] & (data["gap"] <= gap_tolerance)
+    good = genuine(data, gap_tolerance)
     if not good.any():
-        raise ValueError("the dataset holds no converged transition within the gap tolerance")
+        raise ValueError("the dataset holds no genuine predecessor (converged, replay within the gap tolerance)")
     return data[good]
 
 

@@ -4,7 +4,8 @@ Backwards from goal states s_T towards target initial states s0*: at every depth
 all pairs, times all actions, go to the reverse simulator in one batched call; every generated
 transition is kept (Algorithm 1, line 12) — it is the *forward-replayed* one, so it is a true
 transition of the environment even when the optimiser missed; the candidates that are genuine
-predecessors (converged, and replay within ``gap_tolerance`` of the node) are ranked by
+predecessors (converged, and replay within ``gap_tolerance`` of the node; with
+``require_converged=False`` the replay alone decides) are ranked by
 ``r(s) = ‖s − s0*‖_M`` (object centres only) and the best ``breadth`` *distinct* ones of each pair
 become its next active nodes (two candidates within ``gap_tolerance`` of each other, typically the
 same pushes in another order, count once). A pair stops at ``depth`` or when its best rank
@@ -32,7 +33,7 @@ from tensordict import TensorDict
 from rtg.envs.push_env import PushEnv
 from rtg.reverse import ReverseSimulator
 
-__all__ = ["SearchStats", "beam_search", "rank", "sample_pushes", "transitions"]
+__all__ = ["SearchStats", "beam_search", "genuine", "rank", "sample_pushes", "transitions"]
 
 
 def rank(state: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -62,6 +63,24 @@ def transitions(env: PushEnv, state: torch.Tensor, action: torch.Tensor, next_st
                  "reward": success.to(torch.float32), "done": success.clone(), "terminated": success,
                  "truncated": torch.zeros_like(success)},
     }, batch_size=[state.shape[0]])
+
+
+def genuine(data: TensorDict, gap_tolerance: float = 0.02) -> torch.Tensor:
+    """``(M,)`` bool: which rows of a search's output are genuine predecessors of their successor node,
+    the rows the beam could expand (its ``genuine`` column; for datasets written before that column,
+    converged with a replay gap within ``gap_tolerance``).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> rows = TensorDict({"converged": torch.tensor([True, True, False]),
+        ...                    "gap": torch.tensor([0.0, 0.5, 0.0])}, batch_size=[3])
+        >>> genuine(rows).tolist()
+        [True, False, False]
+    """
+    if "genuine" in data.keys():
+        return data["genuine"]
+    return data["converged"] & (data["gap"] <= gap_tolerance)
 
 
 def sample_pushes(count: int, env: PushEnv, generator: torch.Generator, travel: tuple[float, float] = (0.5, 1.0)
@@ -141,6 +160,7 @@ def beam_search(
     progress=None,
     candidates: int = 48,
     generator: torch.Generator | None = None,
+    require_converged: bool = True,
 ) -> TensorDict | tuple[TensorDict, SearchStats]:
     """Algorithm 1 for the pairs ``(goal_states[p], target_states[p])``, all pairs at once.
 
@@ -156,6 +176,10 @@ def beam_search(
         patience: a pair stops after this many stale depths in a row (>= 1; 1 is Algorithm 1).
         gap_tolerance: a candidate is a node (expanded further) only if it converged and its
             replay lands within this mean object-centre distance of its successor.
+        require_converged: False: the replay alone decides (any collision-free candidate whose
+            replay lands within ``gap_tolerance``, whatever the SQP's status): the chain to the
+            goal holds just as well, and where the solver stalls short of its tolerance (ArtManip)
+            the replay still finds predecessors.
         reverse: the reverse simulator (default ``ReverseSimulator(env)``).
         max_candidates: candidates per reverse call (bounds memory; results agree to round-off).
         return_stats: also return a :class:`SearchStats`.
@@ -165,7 +189,8 @@ def beam_search(
 
     Returns:
         The transitions (see :func:`transitions`) plus ``depth`` (reverse steps from the goal,
-        1 = ends in s_T), ``pair``, ``gap``, ``converged``, ``rank`` (of the predecessor) and
+        1 = ends in s_T), ``pair``, ``gap``, ``converged``, ``genuine`` (the candidate qualified
+        as a node, see :func:`genuine`), ``rank`` (of the predecessor) and
         ``parent`` (the row whose predecessor this transition's successor node is; -1 at depth 1),
         so following ``parent`` from a kept node walks its chain of true transitions to the goal;
         optionally the stats.
@@ -242,9 +267,13 @@ def beam_search(
         true = ~env.task.overlaps(prev) & res["push_valid"]
         node_rank = rank(prev, target_states[pair])
         batch = transitions(env, prev[true], action[true], replayed[true])
+        good = true & (res["gap"] <= gap_tolerance)
+        if require_converged:
+            good &= res["converged"]
         batch["depth"] = torch.full((int(true.sum()),), d, dtype=torch.long)
         for key in ("gap", "converged"):
             batch[key] = res[key][true]
+        batch["genuine"] = good[true]
         batch["pair"], batch["rank"], batch["parent"] = pair[true], node_rank[true], parent[true]
         index = torch.full((states.shape[0],), -1)
         index[true] = stored + torch.arange(int(true.sum()))
@@ -254,7 +283,6 @@ def beam_search(
         if progress is not None:
             progress(batch.batch_size[0])
         # Select-Top-Nodes per pair among the genuine predecessors
-        good = true & res["converged"] & (res["gap"] <= gap_tolerance)
         keep_nodes = []
         for p in pair[good].unique().tolist():
             mine = (good & (pair == p)).nonzero().squeeze(-1)

@@ -9,6 +9,7 @@ from tensordict import TensorDict
 
 from rtg.envs.render import render_state
 from rtg.envs.tasks import Task
+from rtg.search.beam import genuine
 
 __all__ = ["chain", "save_chain", "save_gap_histogram"]
 
@@ -16,13 +17,13 @@ __all__ = ["chain", "save_chain", "save_gap_histogram"]
 def chain(data: TensorDict, gap_tolerance: float = 0.02) -> torch.Tensor:
     """States ``(d + 1, N, 6)`` of the deepest chain in ``data``, in forward order, ending in the goal.
 
-    Starts from the best-ranked genuine predecessor (converged, gap within ``gap_tolerance``) at the
+    Starts from the best-ranked genuine predecessor (:func:`rtg.search.genuine`) at the
     largest depth and follows ``parent`` to depth 1; each state goes to the next by a true
     transition whose replay lands within the tolerance of it.
     """
-    good = data["converged"] & (data["gap"] <= gap_tolerance)
+    good = genuine(data, gap_tolerance)
     if not good.any():
-        raise ValueError("data holds no converged transition within the gap tolerance")
+        raise ValueError("data holds no genuine predecessor (converged, replay within the gap tolerance)")
     depth = torch.where(good, data["depth"], 0)
     deepest = (depth == depth.max()).nonzero().squeeze(-1)
     row = int(deepest[data["rank"][deepest].argmin()])

@@ -15,24 +15,26 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.search.beam import beam_search
+from rtg.search.beam import beam_search, genuine
 from rtg.search.dataset import finished_shards, load_dataset, read_metadata, write_metadata, write_shard
 
 __all__ = ["branching", "generate_dataset", "summary_table"]
+
+OLDER_DEFAULTS = {"action_mode": "discrete", "require_converged": True}  # of datasets written before these settings
 
 
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 4,
                      depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = 0.02, pairs: int = 8,
                      seed: int = 0, progress: bool = True, patience: int = 1, action_mode: str = "discrete",
-                     candidates: int = 48) -> dict:
+                     candidates: int = 48, require_converged: bool = True) -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
 
     Args:
         out: dataset directory.
         task: one of ``rtg.TASKS``.
         transitions: stop once the dataset holds at least this many (>= 1).
-        breadth, depth, min_improvement, gap_tolerance, patience: :func:`rtg.search.beam_search`
-            settings (the beam ablation of the paper's Figure 9 varies breadth and depth).
+        breadth, depth, min_improvement, gap_tolerance, patience, require_converged:
+            :func:`rtg.search.beam_search` settings (the beam ablation of the paper's Figure 9 varies breadth and depth).
         pairs: pairs searched together in one round (>= 1).
         seed: base seed of the rounds.
         progress: show a progress bar (transitions, rate, ETA).
@@ -52,12 +54,12 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     out = Path(out)
     config = {"task": task, "breadth": breadth, "depth": depth, "min_improvement": min_improvement,
               "gap_tolerance": gap_tolerance, "patience": patience, "pairs": pairs, "seed": seed,
-              "action_mode": action_mode}
+              "action_mode": action_mode, "require_converged": require_converged}
     if action_mode == "continuous":
         config["candidates"] = candidates
     if (out / "metadata.json").exists():
         meta = read_metadata(out, task)
-        if {"action_mode": "discrete"} | meta["config"] != config:  # (datasets older than action_mode are discrete)
+        if OLDER_DEFAULTS | meta["config"] != config:
             raise ValueError(f"{out} was generated with other settings {meta['config']}, not {config}")
     else:
         meta = {"task": task, "rtg_version": rtg.__version__, "config": config, "rounds": []}
@@ -76,7 +78,8 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         bar.set_description(f"round {r}")
         data, stats = beam_search(env, goals, targets, breadth=breadth, depth=depth, min_improvement=min_improvement,
                                   gap_tolerance=gap_tolerance, patience=patience, return_stats=True,
-                                  progress=bar.update, candidates=candidates, generator=gen)
+                                  progress=bar.update, candidates=candidates, generator=gen,
+                                  require_converged=require_converged)
         write_shard(out, r, data)
         rounds[r] = {
             "round": r, "transitions": data.batch_size[0], "expansions": stats.expansions,
@@ -128,16 +131,16 @@ def branching(data, gap_tolerance: float = 0.02) -> dict:
     """What the search found below each expanded node (goals excluded), averaged over the nodes.
 
     ``stored``: transitions kept per node (of its candidates, those with a collision-free
-    predecessor and pusher start); ``genuine``: of these, predecessors that converged and replay
-    within ``gap_tolerance`` (the ones the beam may expand); ``improving``: genuine predecessors
+    predecessor and pusher start); ``genuine``: of these, the ones the beam may expand
+    (:func:`rtg.search.genuine`); ``improving``: genuine predecessors
     ranked closer to the target than the node; ``without_improving``: the fraction of nodes with
     none. Where ``improving`` is small the pairs stop early and the beams close little of their
     distance.
 
     Args:
-        data: a dataset with the ``parent``, ``rank``, ``converged`` and ``gap`` columns of
-            :func:`rtg.search.beam_search`.
-        gap_tolerance: the search's gap tolerance.
+        data: a dataset with the ``parent`` and ``rank`` columns of :func:`rtg.search.beam_search`
+            and what :func:`rtg.search.genuine` reads.
+        gap_tolerance: the search's gap tolerance (for datasets without a ``genuine`` column).
 
     Example:
         >>> import torch
@@ -149,7 +152,7 @@ def branching(data, gap_tolerance: float = 0.02) -> dict:
         {'nodes': 1, 'stored': 2.0, 'genuine': 1.0, 'improving': 1.0, 'without_improving': 0.0}
     """
     parent, rank = data["parent"], data["rank"].double()
-    genuine = data["converged"] & (data["gap"] <= gap_tolerance)
+    good = genuine(data, gap_tolerance)
     child = parent >= 0
     nodes, slot = parent[child].unique(return_inverse=True)
     if nodes.numel() == 0:
@@ -158,8 +161,8 @@ def branching(data, gap_tolerance: float = 0.02) -> dict:
     def count(mask: torch.Tensor) -> torch.Tensor:  # per node, its children where mask holds
         return torch.zeros(nodes.numel(), dtype=torch.float64).index_add_(0, slot, mask[child].double())
 
-    improving = count(genuine & (rank < rank[parent.clamp_min(0)]))
-    return {"nodes": nodes.numel(), "stored": float(count(child).mean()), "genuine": float(count(genuine).mean()),
+    improving = count(good & (rank < rank[parent.clamp_min(0)]))
+    return {"nodes": nodes.numel(), "stored": float(count(child).mean()), "genuine": float(count(good).mean()),
             "improving": float(improving.mean()), "without_improving": float((improving == 0).double().mean())}
 
 

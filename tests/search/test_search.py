@@ -134,6 +134,16 @@ def test_branching_counts_each_expanded_nodes_children_as_a_loop_over_nodes_does
     assert stats["without_improving"] == pytest.approx(float((expected[:, 2] == 0).double().mean()))
 
 
+def test_without_require_converged_the_replay_alone_decides(search):
+    env, goals, targets, data, _ = search
+    first = data[data["depth"] == 1]
+    assert torch.equal(first["genuine"], first["converged"] & (first["gap"] <= 0.02))
+    loose = beam_search(env, goals, targets, breadth=SMALL["breadth"], depth=1, require_converged=False)
+    assert torch.equal(loose["state"], first["state"])  # the same candidates; only the rule differs
+    assert torch.equal(loose["genuine"], loose["gap"] <= 0.02)
+    assert (loose["genuine"] & ~loose["converged"]).any()  # stalled solves whose replay lands anyway
+
+
 def test_patience_searches_on_past_stale_depths(search):
     env, goals, targets, data, stats = search
     patient, more = beam_search(env, goals, targets, patience=2, return_stats=True, **SMALL)
