@@ -20,7 +20,7 @@ from the same initial guess; the table gives both times and violations.
 
 Usage:
     python bench/reverse.py [--tasks gathering sorting artmanip] [--goals 1] [--batch 8] [--max-iterations 100]
-                            [--action-mode discrete|continuous]
+                            [--action-mode discrete|continuous] [--json PATH]
 
 Writes bench/results/reverse.json next to this file.
 """
@@ -137,6 +137,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=8, help="expansions timed together in one call")
     parser.add_argument("--max-iterations", type=int, default=100)
     parser.add_argument("--action-mode", choices=rtg.envs.ACTION_MODES, default="discrete")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="where to write the results (default bench/results/reverse[_continuous].json)")
     args = parser.parse_args()
     rows = []
     print(f"{args.action_mode} actions")
@@ -164,8 +166,8 @@ def main() -> None:
               f"{peer['ours_violation']:.1e}, {peer['ours_iterations']} its | SLSQP {peer['slsqp_s']:.2f} s, violation "
               f"{peer['slsqp_violation']:.1e}, {peer['slsqp_iterations']} its ({peer['slsqp_message']}) | "
               f"SLSQP / ours = {peer['speedup']:.1f}x", flush=True)
-    out = Path(__file__).parent / "results" / name
-    out.parent.mkdir(exist_ok=True)
+    out = args.json or Path(__file__).parent / "results" / name
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
     print(f"wrote {out}")
 
