@@ -55,5 +55,5 @@ def test_demonstrations_are_the_rows_on_chains_into_the_goal():
     data = TensorDict({"converged": torch.tensor([True, True, False]), "gap": torch.tensor([0.0, 0.5, 0.0]),
                        "x": torch.arange(3)}, [3])
     assert demonstrations(data)["x"].tolist() == [0]
-    with pytest.raises(ValueError, match="no converged"):
+    with pytest.raises(ValueError, match="no genuine predecessor"):
         demonstrations(data[1:])
