@@ -97,6 +97,7 @@ class Config:
     hidden: str = "512,512,128"
     network: str = "mlp"  # DQN / DDQN: "mlp" (the paper's) | "objects" (one head shared by all objects)
     layer_norm: bool = False  # DQN / DDQN: LayerNorm after every hidden layer (RLPD's critic; not in the paper)
+    bc_weight: float = 0.0  # TD3: > 0 adds TD3+BC's cloning term on the offline rows (2.5 in Fujimoto & Gu; not in the paper)
     out: str = "results"
     stop_after: int = 0  # >0: stop at the first checkpoint past this many interactions (rerun to resume)
     wandb: bool = False
@@ -125,6 +126,8 @@ def parse() -> Config:
     if (cfg.network != "mlp" or cfg.layer_norm) and (cfg.algo == "td3" or cfg.method in OFFLINE_METHODS):
         parser.error("--network and --layer-norm shape the DQN / DDQN Q network; "
                      "not for --algo td3 or --method bc / cql")
+    if cfg.bc_weight and not (cfg.algo == "td3" and cfg.method in REPLAY_METHODS):
+        parser.error(f"--bc-weight needs --algo td3 and a method with offline data ({' / '.join(REPLAY_METHODS)})")
     if cfg.return_bound and not (cfg.value_transform == "log" and cfg.method in CHAIN_METHODS):
         parser.error(f"--return-bound needs --value-transform log and --method {' / '.join(CHAIN_METHODS)} "
                      "(the RTG chains)")
@@ -184,7 +187,7 @@ def train(cfg: Config) -> Path:
 
     hidden = [int(h) for h in cfg.hidden.split(",")]
     if cfg.algo == "td3":
-        agent = make_td3(env, gamma, cfg.lr, num_cells=hidden)
+        agent = make_td3(env, gamma, cfg.lr, num_cells=hidden, bc_weight=cfg.bc_weight)
     elif cfg.method == "bc":
         agent = make_bc(env, cfg.lr, num_cells=hidden)
     elif cfg.method == "cql":

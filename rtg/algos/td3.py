@@ -14,6 +14,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
 
+from rtg.data.mixed import OFFLINE, SIDE_KEY
 from rtg.envs.push_env import PushEnv
 
 __all__ = ["TD3Agent", "make_td3"]
@@ -31,6 +32,8 @@ class TD3Agent:
     actor_optimizer: torch.optim.Optimizer
     critic_optimizer: torch.optim.Optimizer
     actor_delay: int = 2
+    bc_weight: float = 0.0
+    action_scale: torch.Tensor | None = None
     steps: int = 0
 
     @property
@@ -48,11 +51,22 @@ class TD3Agent:
         self.steps += 1
         if self.steps % self.actor_delay == 0:
             actor_loss, _ = self.loss.actor_loss(batch)
+            offline = batch.get(SIDE_KEY, None)
+            if self.bc_weight and offline is not None and (offline == OFFLINE).any():
+                actor_loss = self._with_behaviour_cloning(batch, actor_loss, offline == OFFLINE)
             self.actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_optimizer.step()
             self.target_update.step()
         return float(critic_loss.detach())
+
+    def _with_behaviour_cloning(self, batch: TensorDict, actor_loss: torch.Tensor, offline: torch.Tensor
+                                ) -> torch.Tensor:
+        """TD3+BC (Fujimoto & Gu, 2021): ``−λ Q(s, π(s)) + ‖(π(s) − a) / scale‖²`` on the offline rows, with
+        ``λ = bc_weight / mean |Q|`` (``actor_loss`` is ``−mean Q``) and the action box's half widths as scale."""
+        action = self.actor(batch.select("observation").clone())["action"]
+        clone = (((action - batch["action"]) / self.action_scale) ** 2).sum(-1)[offline].mean()
+        return self.bc_weight / actor_loss.detach().abs().clamp_min(1e-6) * actor_loss + clone
 
     def state_dict(self) -> dict:
         return {"loss": self.loss.state_dict(), "actor_optimizer": self.actor_optimizer.state_dict(),
@@ -68,8 +82,12 @@ class TD3Agent:
 
 
 def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256), exploration_sigma: float = 0.1,
-             policy_noise: float = 0.2, noise_clip: float = 0.5, tau: float = 0.005) -> TD3Agent:
+             policy_noise: float = 0.2, noise_clip: float = 0.5, tau: float = 0.005, bc_weight: float = 0.0) -> TD3Agent:
     """A TD3 agent for a continuous-action env; exploration adds Gaussian noise and stays in the action box.
+
+    ``bc_weight`` > 0 adds TD3+BC's behaviour-cloning term (Fujimoto & Gu, 2021; α = 2.5 there) on the
+    rows of a batch that came from the offline side (``batch["side"]``, :class:`rtg.data.MixedReplayBuffer`);
+    0 is plain TD3, the paper's.
 
     Example:
         >>> import rtg
@@ -80,6 +98,8 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     """
     if env.action_mode != "continuous":
         raise ValueError("TD3 needs a continuous-action env (action_mode='continuous')")
+    if not bc_weight >= 0:
+        raise ValueError(f"bc_weight must be >= 0, got {bc_weight!r}")
     spec = env.action_spec_unbatched
     obs, act = env.task.observation_size, spec.shape[-1]
     actor = TensorDictSequential(
@@ -96,4 +116,5 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     actor_opt = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr)
     critic_opt = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr)
     return TD3Agent(actor, TensorDictSequential(actor, exploration), exploration, loss, SoftUpdate(loss, tau=tau),
-                    actor_opt, critic_opt)
+                    actor_opt, critic_opt, bc_weight=float(bc_weight),
+                    action_scale=(spec.space.high - spec.space.low) / 2)

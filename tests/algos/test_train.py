@@ -148,3 +148,31 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     assert sum(report["greedy"]["objects_inside_at_failure"]) == report["greedy"]["failures"]
     assert all(0.0 <= v <= 1.0 for v in report["direction_probe"].values())
     assert [r["depth"] for r in report["bellman"]] == [1]  # the tiny dataset is one reverse step deep
+
+
+def test_td3_bc_pulls_the_actor_to_the_offline_actions_only():
+    from rtg.algos import make_td3
+    from rtg.data.mixed import OFFLINE, ONLINE
+
+    env = rtg.make_env("gathering", num_envs=64, seed=0, action_mode="continuous")
+    td = env.reset()
+    g = torch.Generator().manual_seed(0)
+    box = env.action_spec_unbatched.space
+    td["action"] = box.low + (box.high - box.low) * torch.rand(64, 4, generator=g)
+    batch = env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
+                                ("next", "done"), ("next", "terminated"))
+    batch["side"] = torch.tensor([OFFLINE, ONLINE]).repeat(32)
+    offline = batch["side"] == OFFLINE
+
+    def miss(agent, rows):  # mean squared distance of the actor's actions to the batch's, in half widths
+        with torch.no_grad():
+            action = agent.actor(batch.select("observation").clone())["action"]
+        return float((((action - batch["action"]) / agent.action_scale) ** 2).sum(-1)[rows].mean())
+
+    torch.manual_seed(0)
+    agent = make_td3(env, 0.8, 1e-3, num_cells=(64,), bc_weight=0.05)  # cloning dominates
+    before = miss(agent, offline)
+    for _ in range(600):
+        agent.update(batch.clone())
+    assert miss(agent, offline) < 0.3 * before
+    assert miss(agent, offline) < 0.5 * miss(agent, ~offline)  # the online rows' actions are not cloned
