@@ -176,16 +176,16 @@ def beam_search(
         patience: a pair stops after this many stale depths in a row (>= 1; 1 is Algorithm 1).
         gap_tolerance: a candidate is a node (expanded further) only if it converged and its
             replay lands within this mean object-centre distance of its successor.
-        require_converged: False: the replay alone decides (any collision-free candidate whose
-            replay lands within ``gap_tolerance``, whatever the SQP's status): the chain to the
-            goal holds just as well, and where the solver stalls short of its tolerance (ArtManip)
-            the replay still finds predecessors.
         reverse: the reverse simulator (default ``ReverseSimulator(env)``).
         max_candidates: candidates per reverse call (bounds memory; results agree to round-off).
         return_stats: also return a :class:`SearchStats`.
         progress: optional callable ``progress(transitions_added)`` called after each reverse call.
         candidates: continuous env only: sampled pushes per node (>= 1).
         generator: continuous env only: draws the sampled pushes (default: seeded with 0).
+        require_converged: False: the replay alone decides (any collision-free candidate whose
+            replay lands within ``gap_tolerance``, whatever the SQP's status): the chain to the
+            goal holds just as well, and where the solver stalls short of its tolerance (ArtManip)
+            the replay still finds predecessors.
 
     Returns:
         The transitions (see :func:`transitions`) plus ``depth`` (reverse steps from the goal,
