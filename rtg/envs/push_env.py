@@ -235,8 +235,9 @@ class PushEnv(EnvBase):
         states = states.to("cpu", torch.float64)
         if not torch.isfinite(states).all():
             raise ValueError(f"{name} must be finite")
-        if self.task.overlaps(states).any():
-            raise ValueError(f"{name} holds states whose bodies overlap")
+        if not self.task.admissible(states).all():
+            raise ValueError(f"{name} holds states whose bodies overlap or whose hinges are open "
+                             "(task.admissible)")
         return states
 
     def _checked_continuous(self, action: torch.Tensor) -> torch.Tensor:

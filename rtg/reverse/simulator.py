@@ -36,6 +36,9 @@ class ReverseSimulator:
         options: :class:`~rtg.reverse.sqp.SQPOptions` (iteration cap, tolerances, KKT method).
         objective_weight: weight of the paper's Eq. 6 term ``Σ_i x_0^i · d`` (bodies moved back
             along the push); with as many constraints as unknowns it only breaks ties in the merit.
+            None: 1e-3, and 0 where the scene has hinges: there the damped step's bias
+            ``E ≈ −ρA⁻ᵀg`` stalls the solve (measured on 16 ArtManip pushes restarted from their
+            true trajectory perturbed by 1e-4: 15 converge without the term, none with it).
         backend: how the constraints are evaluated: ``"auto"``, ``"torch"`` (the differentiable
             reference) or ``"compiled"`` (the forward push's numba kernels; see
             :mod:`rtg.reverse.trajectory`).
@@ -52,7 +55,7 @@ class ReverseSimulator:
         ['constraint_violation', 'converged', 'gap', 'iterations']
     """
 
-    def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float = 1e-3,
+    def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float | None = None,
                  backend: str = "auto", settle: int = 6):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
@@ -60,6 +63,8 @@ class ReverseSimulator:
             raise ValueError("ReverseSimulator needs an env whose simulator is quasi_static")
         self.env, self.sim = env, env.sim
         self.options = options or SQPOptions()
+        if objective_weight is None:
+            objective_weight = 0.0 if env.sim.scene.joint_bodies.numel() else 1e-3
         self.objective_weight = float(objective_weight)
         self.substeps = env.dynamics.substeps
         if not isinstance(settle, int) or settle < 0:

@@ -146,7 +146,7 @@ def solve_sqp(problem: StagedProblem, v0: torch.Tensor, options: SQPOptions = SQ
         since_best[idx] = torch.where(improved, 0, since_best[idx] + 1)
         stalled = ((failures[idx] >= 3) | (since_best[idx] >= options.stall_iterations)) & (
             violation[idx] > options.tolerance)
-        # stalled within ε_c: the rounding floor of stiff rows (ArtManip's hinges sit at ~1e-9), not infeasibility
+        # stalled within ε_c: stiff rows stop improving at their rounding floor, which is not infeasibility
         at_floor = c1 <= options.feasibility_bound
         status[idx[stalled]] = torch.where(at_floor[stalled], STATUS.index("converged"), STATUS.index("infeasible"))
         running[idx[stalled]] = False

@@ -7,10 +7,22 @@ The constraints are exactly what the forward push solves (:func:`rtg.sim.drive_p
 
 - stage 0 (5 rows): the pusher sits at q_0 with angle 0, and q_0 is the action's start — the α rule
   :func:`rtg.sim.pusher_start` at p_0 for a discrete push, the given (x, y) for a continuous one;
+  with hinges, 2 more rows per hinge: its anchors coincide at p_0 (the predecessor is a closed chain);
 - stage k = 1..h (n_v rows): ``Λ_k = ∇Ψ(p_k; p_{k-1}, c_k) = 0`` with the control ``c_k`` of the
   forward tracking law (:func:`rtg.sim.push.tracking_control`, target ``q + (k/h)·displacement``),
   and ``q_k − q_{k-1} = 0``;
-- the objects of p_h are the given end state: those entries are pinned, not variables.
+- the objects of p_h are the given end state: those entries are pinned, not variables, except the
+  position of each hinge's second body, which may move by the hinge's elastic stretch.
+
+Why the hinge rows. The forward step closes an open hinge almost completely (its stretch shrinks by
+about damping/(dt · stiffness) ≈ 2e-6 a sub-step), turning the opening into a rigid motion of the
+links. So without them p_0 is fixed only up to 2 directions per hinge, and the solve settles in
+any point of that family: measured on ArtManip goal states, converged predecessors had hinges
+open by 0.6–1.2, chains torn apart that the first sub-step snaps shut. Their replays are true
+transitions, but from states no episode visits, and a torn chain has no predecessor in turn (the
+beams ended at depth 2). Closing the hinges at p_0 picks the closed chain out of the family; the 2
+freed end coordinates per hinge keep the system square and absorb the stretch the push leaves
+(~1e-10 in forward replays).
 
 Quasi-static only (the mode the paper generates with): Λ_k then couples p_k and p_{k-1} alone.
 
@@ -31,6 +43,7 @@ from rtg.reverse.compiled import compiled_model, stage_residuals, trajectory_ove
 from rtg.sim import Simulator, pusher_start
 from rtg.sim.push import BACKENDS, compiled_applies, tracking_control
 from rtg.sim.scenes import overlapping_pairs
+from rtg.sim.terms.kinematics import world_offset
 
 __all__ = ["PushTrajectory", "StageJacobians"]
 
@@ -56,10 +69,14 @@ class PushTrajectory:
         body: ``(B,)`` pushed body of a discrete action (its start follows the α rule), or None.
         start: ``(B, 2)`` fixed pusher start of a continuous action, or None.
         backend: ``"auto"``, ``"torch"`` or ``"compiled"`` (see the module notes).
+        precondition: express each sub-step's rows as the forward Newton step ``(∇²Ψ)⁻¹ Λ_k``
+            instead of the force ``Λ_k`` (a left preconditioner by stage; same solutions). None:
+            where the scene has hinges, whose stiff penalty spreads the force rows over ~5e5.
     """
 
     def __init__(self, sim: Simulator, end_state: torch.Tensor, displacement: torch.Tensor, substeps: int,
-                 body: torch.Tensor | None = None, start: torch.Tensor | None = None, backend: str = "auto"):
+                 body: torch.Tensor | None = None, start: torch.Tensor | None = None, backend: str = "auto",
+                 precondition: bool | None = None):
         if sim.mode != "quasi_static":
             raise ValueError("the reverse push trajectory needs a quasi_static simulator (paper App. E)")
         if (body is None) == (start is None):
@@ -71,17 +88,22 @@ class PushTrajectory:
                              "float64, CPU, 'ipc' barrier, exact Hessian)")
         self.compiled = compiled_model(sim) if backend != "torch" and compiled_applies(sim) else None
         self.sim, self.h = sim, int(substeps)
+        self.precondition = bool(sim.scene.joint_bodies.numel()) if precondition is None else bool(precondition)
         self.bodies = sim.num_bodies
         self.nv = 3 * self.bodies + 2
         self.end = end_state[..., :3].to(sim.dtype)
         self.displacement = displacement.to(sim.dtype)
         self.direction = self.displacement / self.displacement.norm(dim=-1, keepdim=True)
         self.body, self.start = body, None if start is None else start.to(sim.dtype)
+        scene = sim.scene
+        self.joints, self.anchors = scene.joint_bodies, scene.joint_anchors.to(sim.dtype)  # (J, 2), (J, 2, 2)
         pinned = torch.zeros(self.h + 1, self.nv, dtype=torch.bool)
-        pinned[self.h, 3:3 * self.bodies] = True  # the objects' end poses are given
+        pinned[self.h, 3:3 * self.bodies] = True  # the objects' end poses are given ...
+        for b in self.joints[:, 1].tolist():  # ... up to the hinges' stretch
+            pinned[self.h, 3 * b:3 * b + 2] = False
         self.pinned = pinned
         rows = torch.ones(self.h + 1, self.nv, dtype=torch.bool)
-        rows[0, START_ROWS:] = False
+        rows[0, START_ROWS + 2 * self.joints.shape[0]:] = False
         self.rows = rows  # which constraint slots are real
 
     # ------------------------------------------------------------------ layout
@@ -138,9 +160,31 @@ class PushTrajectory:
             own[:, 0, :2, 3 * N:] = -eye2
             own[:, 0, 3:5, 3 * N:] = eye2
             own[:, 0, 3:5, :3 * N] = -d_start
+        if self.joints.numel():  # the hinges are closed at p_0
+            J = self.joints.shape[0]
+            a, b = self.joints.unbind(-1)
+            r, d_r, _ = world_offset(p[:, 0, a], self.anchors[:, 0], p[:, 0, b], self.anchors[:, 1])
+            value[:, 0, START_ROWS:START_ROWS + 2 * J] = r.flatten(1)
+            if jacobians:
+                rows = START_ROWS + torch.arange(2 * J).reshape(J, 2, 1)
+                cols_a, cols_b = (3 * a[:, None, None] + torch.arange(3)), (3 * b[:, None, None] + torch.arange(3))
+                own[:, 0, rows, cols_a] = d_r[..., :3]
+                own[:, 0, rows, cols_b] = d_r[..., 3:]
 
         # stages 1..h: the forward step's optimality conditions and the copied start
-        lam, d_next, d_cur, d_q = self._stage_rows(p, q, idx, jacobians)
+        lam, d_next, d_cur, d_q = self._stage_rows(p, q, idx, jacobians or self.precondition)
+        if self.precondition:  # rows in length units: the forward Newton step (∇²Ψ)⁻¹ Λ_k of each sub-step
+            n = 3 * N
+            hessian = d_next.reshape(B, h, n, n)
+            rhs = [lam.reshape(B, h, n, 1)]
+            if jacobians:
+                rhs += [d_cur.reshape(B, h, n, n), d_q.reshape(B, h, n, 2)]
+            solved, info = torch.linalg.solve_ex(hessian, torch.cat(rhs, -1))
+            solved = solved.masked_fill((info != 0)[..., None, None], torch.nan)  # a singular stage: not a solution
+            lam = solved[..., 0]
+            if jacobians:
+                d_next = torch.eye(n, dtype=v.dtype).expand(B, h, n, n)
+                d_cur, d_q = solved[..., 1:1 + n], solved[..., 1 + n:]
         if jacobians:
             own[:, 1:, :3 * N, :3 * N] = d_next.reshape(B, h, 3 * N, 3 * N)
             prev[:, :, :3 * N, :3 * N] = d_cur.reshape(B, h, 3 * N, 3 * N)

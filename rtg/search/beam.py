@@ -182,10 +182,11 @@ def beam_search(
         progress: optional callable ``progress(transitions_added)`` called after each reverse call.
         candidates: continuous env only: sampled pushes per node (>= 1).
         generator: continuous env only: draws the sampled pushes (default: seeded with 0).
-        require_converged: False: the replay alone decides (any collision-free candidate whose
+        require_converged: False: the replay alone decides (any admissible candidate whose
             replay lands within ``gap_tolerance``, whatever the SQP's status): the chain to the
-            goal holds just as well, and where the solver stalls short of its tolerance (ArtManip)
-            the replay still finds predecessors.
+            goal holds just as well, and where the solver stalls short of its tolerance the
+            replay still finds predecessors. Only predecessors that are admissible states
+            (``env.task.admissible``: no overlap, closed hinges) are stored at all.
 
     Returns:
         The transitions (see :func:`transitions`) plus ``depth`` (reverse steps from the goal,
@@ -264,7 +265,7 @@ def beam_search(
         stats.iterations += res["iterations"].tolist()
         stats.gaps += res["gap"][res["converged"]].tolist()
         prev, replayed = res["prev_state"], res["replayed_state"]
-        true = ~env.task.overlaps(prev) & res["push_valid"]
+        true = env.task.admissible(prev) & res["push_valid"]
         node_rank = rank(prev, target_states[pair])
         batch = transitions(env, prev[true], action[true], replayed[true])
         good = true & (res["gap"] <= gap_tolerance)

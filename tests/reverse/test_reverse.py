@@ -8,7 +8,7 @@ import rtg
 from rtg.envs import decode_discrete
 from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
 from rtg.reverse.sqp import StagedProblem, solve_sqp
-from rtg.sim import pusher_start
+from rtg.sim import drive_pusher, pusher_start
 from rtg.sim.push import tracking_control
 
 f64 = torch.float64
@@ -206,18 +206,68 @@ def test_a_nearly_feasible_start_converges_at_once():
     assert STATUS[int(result.status[0])] == "converged" and int(result.iterations[0]) <= 3
 
 
-def test_a_chain_push_that_stalls_at_the_rounding_floor_of_its_hinges_is_converged():
-    # ArtManip goal seed 1, actions 9 and 37: ‖E‖∞ stops at ~2e-9 (the stiff hinge rows' rounding floor, above the
-    # 1e-9 tolerance) and the iteration stalls there; within ε_c that is a solution, and the replay confirms it
+def _chain_pushes(count=16, seed=3):
+    """ArtManip pushes from p(s0): the env, start states, their pushes and the pushes' sub-step trajectories."""
+    env = rtg.make_env("artmanip", num_envs=count, seed=0)
+    s0 = env.task.sample_initial_states(count, torch.Generator().manual_seed(seed))
+    action = torch.randint(env.num_actions, (count,), generator=torch.Generator().manual_seed(seed + 1))
+    body, angle = decode_discrete(action, env.task.num_objects)
+    displacement = env.push_stride * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    start = pusher_start(env.sim, s0, body, displacement / env.push_stride)
+    pushed = drive_pusher(env.sim, s0, start, displacement, env.dynamics.substeps)
+    s1 = torch.zeros_like(s0)
+    s1[..., :3] = pushed.trajectory[:, -1]
+    problem = PushTrajectory(env.sim, s1, displacement, env.dynamics.substeps, body=body)
+    return env, s0, s1, problem, problem.pack(pushed.trajectory, start), pushed.converged
+
+
+def test_chain_predecessors_close_their_hinges_and_rows_match_finite_differences():
+    env, s0, s1, problem, v, _ = _chain_pushes(count=3)
+    joints = env.sim.scene.joint_bodies.shape[0]
+    assert problem.rows[0].sum() == 5 + 2 * joints and problem.precondition
+    assert (~problem.pinned[-1]).sum() == 5 + 2 * joints  # the pusher, q, and the hinges' stretch
+    value = problem.constraints(v, torch.arange(3))[:, 0, 5:5 + 2 * joints]
+    assert value.abs().max() < 1e-12  # p(s0) chains are closed
+    raw = PushTrajectory(env.sim, s1, problem.displacement, problem.h, body=problem.body, precondition=False)
+    opened = v.clone()
+    opened[:, 0, 3:6] += torch.tensor([0.3, -0.2, 0.1], dtype=f64)  # link 1 pulled off its hinge at p_0
+    jac = raw.jacobians(opened, torch.arange(3))
+    direction = torch.randn(opened.shape, generator=torch.Generator().manual_seed(0), dtype=f64) * ~raw.pinned
+    eps = 1e-6
+    fd = (raw.constraints(opened + eps * direction, torch.arange(3))
+          - raw.constraints(opened - eps * direction, torch.arange(3)))[:, 0] / (2 * eps)
+    assert torch.allclose(fd, torch.einsum("bij,bj->bi", jac.own[:, 0], direction[:, 0]), atol=1e-7)
+    assert jac.value[:, 0, 5:7].abs().max() > 0.1  # the opened hinge shows in the closure rows
+
+
+def test_chain_pushes_are_recovered_from_a_perturbed_trajectory_with_closed_hinges():
+    # measured: 15 of 16 converge (3 of 16 with force rows and the Eq. 6 term, which stall at the stiff
+    # hinges' floor); the converged predecessors are the pushes' true start states
+    env, s0, s1, problem, v, forward_converged = _chain_pushes()
+    rs = ReverseSimulator(env)
+    assert rs.objective_weight == 0.0
+    staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, rs.objective_gradient(problem),
+                           problem.pinned, problem.rows)
+    noise = torch.randn(v.shape, generator=torch.Generator().manual_seed(0), dtype=f64) * ~problem.pinned
+    result = solve_sqp(staged, v + 1e-4 * noise, SQPOptions())
+    converged = result.status == STATUS.index("converged")
+    assert int(converged.sum()) >= 12
+    p0 = problem.poses(result.v)[converged, 0]
+    prev = torch.cat([p0, torch.zeros_like(p0)], -1)
+    exact = forward_converged[converged]  # (two forward pushes stop at their Newton cap: no exact start to find)
+    assert (p0[exact, 1:] - s0[converged][exact, 1:, :3]).abs().max() < 1e-4  # measured 4e-6
+    assert env.task.hinge_separation(prev).max() < 1e-8 and env.task.admissible(prev).all()
+
+
+def test_a_torn_chain_is_not_an_admissible_state():
     env = rtg.make_env("artmanip", num_envs=2, seed=0)
-    goal = env.task.sample_goal_states(1, torch.Generator().manual_seed(1)).expand(2, -1, -1)
-    out = ReverseSimulator(env).reverse(goal, torch.tensor([9, 37]))
-    assert out["converged"].all() and (out["constraint_violation"] <= SQPOptions().feasibility_bound).all()
-    assert (out["constraint_violation"] > SQPOptions().tolerance).any()  # the floor case, not the plain one
-    assert (out["gap"] < 1e-3).all() and not env.task.overlaps(out["prev_state"]).any()
-    td = env.reset(TensorDict({"state": out["prev_state"]}, [2]), set_state=True)
-    td["action"] = torch.tensor([9, 37])
-    assert torch.equal(env.step(td)["next", "state"], out["replayed_state"])
+    goal = env.task.sample_goal_states(2, torch.Generator().manual_seed(0))
+    torn = goal.clone()
+    torn[1, 3, :2] += 0.2  # the middle link pulled off both its hinges
+    assert env.task.admissible(goal).all() and env.task.admissible(torn).tolist() == [True, False]
+    assert env.task.hinge_separation(goal).max() < 1e-12
+    with pytest.raises(ValueError, match="hinges are open"):
+        env.reset(TensorDict({"state": torn}, [2]), set_state=True)
 
 
 def test_the_shooting_guess_of_a_push_in_free_space_is_the_forward_push():

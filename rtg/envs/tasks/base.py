@@ -16,8 +16,13 @@ import torch
 
 from rtg.sim import Scene, Simulator
 from rtg.sim.scenes import PARKED, mixed_scene, overlapping_pairs, random_placements
+from rtg.sim.terms.kinematics import world_offset
 
-__all__ = ["GoalRegion", "ScatteredObjects", "Task", "uniform_in_disc"]
+__all__ = ["HINGE_TOLERANCE", "GoalRegion", "ScatteredObjects", "Task", "uniform_in_disc"]
+
+# largest hinge anchor separation of a state a task admits: pushes leave ~1e-6 (the stiff penalty's
+# stretch under the pusher force), a torn chain 0.1–1
+HINGE_TOLERANCE = 1e-3
 
 
 class GoalRegion(NamedTuple):
@@ -117,6 +122,27 @@ class Task(ABC):
     def overlaps(self, state: torch.Tensor) -> torch.Tensor:
         """``(B,)`` bool: whether any collision pair of each state overlaps (exact test)."""
         return overlapping_pairs(self.geometry, state).any(-1)
+
+    def hinge_separation(self, state: torch.Tensor) -> torch.Tensor:
+        """``(B, J)`` distance between the two anchors of each hinge (``J = 0`` without hinges)."""
+        joints, anchors = self.scene.joint_bodies, self.scene.joint_anchors.to(state.dtype)
+        p = state[..., :3]
+        r, _, _ = world_offset(p[:, joints[:, 0]], anchors[:, 0], p[:, joints[:, 1]], anchors[:, 1])
+        return r.norm(dim=-1)
+
+    def admissible(self, state: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` bool: whether each state is one the task's episodes can be in: no two bodies
+        overlap and every hinge is closed within :data:`HINGE_TOLERANCE`.
+
+        Example:
+            >>> import torch, rtg
+            >>> task = rtg.make_env("artmanip").task
+            >>> s = task.sample_goal_states(2, torch.Generator().manual_seed(0))
+            >>> torn = s.clone(); torn[:, 1, 0] -= 0.5                 # the first link pulled off the chain
+            >>> task.admissible(torch.cat([s, torn])).tolist()
+            [True, True, False, False]
+        """
+        return ~self.overlaps(state) & (self.hinge_separation(state) <= HINGE_TOLERANCE).all(-1)
 
     def _initial_with_randomization(self, n: int, generator: torch.Generator) -> torch.Tensor:
         states = self._sample_initial(n, generator)
