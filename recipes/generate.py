@@ -9,7 +9,8 @@ extends it). Writes under ``--out``: ``metadata.json`` (config, counts, statisti
 ``shards/``, ``summary.txt``, ``replay_gap.png`` (the replay-gap histogram, paper Fig. 16) and
 ``trajectory.png`` / ``trajectory.gif`` (the deepest generated chain, played forward into the goal).
 ``--action-mode continuous`` generates data for the TD3 variant: each node is expanded into
-``--candidates`` sampled pushes (x, y, Δx, Δy) instead of the 48 discrete actions.
+``--candidates`` sampled pushes (x, y, Δx, Δy) instead of the 48 discrete actions. ``--workers 2``
+searches two rounds at once, one single-threaded process each (what a 2-core machine does best).
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ def main() -> None:
     parser.add_argument("--patience", type=int, default=1, help="stale depths in a row before a pair stops (1: Algorithm 1)")
     parser.add_argument("--pairs", type=int, default=8, help="pairs searched together in one round")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1,
+                        help="rounds searched at once, one single-threaded process each (2 on this 2-core machine)")
     parser.add_argument("--action-mode", choices=rtg.envs.ACTION_MODES, default="discrete")
     parser.add_argument("--candidates", type=int, default=48, help="continuous: sampled pushes per node")
     parser.add_argument("--require-converged", action=argparse.BooleanOptionalAction, default=True,
@@ -42,7 +45,7 @@ def main() -> None:
     args = parser.parse_args()
     try:
         meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,
-                                args.gap_tolerance, args.pairs, args.seed, patience=args.patience,
+                                args.gap_tolerance, args.pairs, args.seed, patience=args.patience, workers=args.workers,
                                 action_mode=args.action_mode, candidates=args.candidates,
                                 require_converged=args.require_converged)
     except ValueError as err:

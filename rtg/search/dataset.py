@@ -79,7 +79,8 @@ def read_metadata(path: str | Path, task: str | None = None, action_mode: str | 
 
 
 def load_dataset(path: str | Path, task: str | None = None, action_mode: str | None = None) -> TensorDict:
-    """All transitions of the dataset at ``path`` as one TensorDict (see :func:`rtg.search.beam_search`).
+    """All transitions of the dataset at ``path`` as one TensorDict (see :func:`rtg.search.beam_search`):
+    its finished shards, of the rounds its metadata records where it lists them.
 
     Args:
         path: the dataset directory (``recipes/generate.py --out``).
@@ -99,8 +100,11 @@ def load_dataset(path: str | Path, task: str | None = None, action_mode: str | N
         >>> load_dataset(out, task="gathering").batch_size == data.batch_size
         True
     """
-    read_metadata(path, task, action_mode)
+    meta = read_metadata(path, task, action_mode)
     shards = finished_shards(path)
+    if "rounds" in meta:  # only recorded rounds: a worker stopped after writing its shard left no record
+        recorded = {r["round"] for r in meta["rounds"]}
+        shards = [i for i in shards if i in recorded]
     if not shards:
         raise ValueError(f"dataset at {path} has no finished shards")
     parts, offset = [], 0

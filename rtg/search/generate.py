@@ -8,6 +8,11 @@ the last finished round (each round is one shard, written atomically, then recor
 
 from __future__ import annotations
 
+import functools
+import itertools
+import multiprocessing
+import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +31,7 @@ OLDER_DEFAULTS = {"action_mode": "discrete", "require_converged": True}  # of da
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 4,
                      depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = 0.02, pairs: int = 8,
                      seed: int = 0, progress: bool = True, patience: int = 1, action_mode: str = "discrete",
-                     candidates: int = 48, require_converged: bool = True) -> dict:
+                     candidates: int = 48, require_converged: bool = True, workers: int = 1) -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
 
     Args:
@@ -41,12 +46,20 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         action_mode: ``"discrete"`` (every action of every node) or ``"continuous"`` (the TD3
             variant: ``candidates`` sampled pushes per node, see :func:`rtg.search.beam_search`).
         candidates: continuous only: sampled pushes per node.
+        workers: rounds searched at once, each in its own single-threaded process. The
+            small batched solves of a search use a second core poorly (measured: one round on one
+            thread beside another gave 47.9 transitions/s, about what one round gets with both
+            threads), so two workers on two cores nearly double the rate. Every round is the one
+            a single worker would search, but the dataset holds the rounds that finished first:
+            once it reaches ``transitions`` the rounds still running are stopped, so it may lack
+            a round that one worker would have searched and hold a later one instead (a later,
+            larger run fills such gaps first).
 
     Raises:
         ValueError: if ``out`` holds a dataset of another task or made with other settings.
     """
     for name, value in (("transitions", transitions), ("breadth", breadth), ("depth", depth), ("pairs", pairs),
-                        ("candidates", candidates)):
+                        ("candidates", candidates), ("workers", workers)):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
     if action_mode not in rtg.envs.ACTION_MODES:
@@ -67,40 +80,114 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     done = [i for i in finished_shards(out) if i in rounds]
     rounds = {i: rounds[i] for i in done}
     total = sum(r["transitions"] for r in rounds.values())
-    env = rtg.make_env(task, seed=seed, action_mode=action_mode)
+    # wall time of the generate calls (older datasets: their rounds', searched one at a time)
+    t_call, elapsed_before = time.perf_counter(), meta.get("elapsed_s", sum(r["wall_s"] for r in rounds.values()))
     bar = tqdm(total=transitions, initial=min(total, transitions), unit="tr", dynamic_ncols=True, mininterval=2.0,
                disable=not progress)
-    r = max(done, default=-1) + 1
-    while total < transitions:
-        gen = torch.Generator().manual_seed(seed * 1_000_003 + r)
-        goals = env.task.sample_goal_states(pairs, gen)
-        targets = env.task.sample_initial_states(pairs, gen)
-        bar.set_description(f"round {r}")
-        data, stats = beam_search(env, goals, targets, breadth=breadth, depth=depth, min_improvement=min_improvement,
-                                  gap_tolerance=gap_tolerance, patience=patience, return_stats=True,
-                                  progress=bar.update, candidates=candidates, generator=gen,
-                                  require_converged=require_converged)
-        write_shard(out, r, data)
-        rounds[r] = {
-            "round": r, "transitions": data.batch_size[0], "expansions": stats.expansions,
-            "candidates": stats.candidates, "wall_s": stats.wall_s, "reverse_s": stats.reverse_s,
-            "transitions_per_depth": stats.transitions_per_depth, "initial_rank": stats.initial_rank,
-            "best_rank": stats.best_rank, "depth_reached": stats.depth_reached,
-            "closed_fraction": stats.closed_fraction().tolist(),
-            "sqp_iterations_median": float(np.median(stats.iterations)),
-            "converged_fraction": len(stats.gaps) / max(stats.candidates, 1),
-        }
-        total += data.batch_size[0]
+    search = {"breadth": breadth, "depth": depth, "min_improvement": min_improvement, "gap_tolerance": gap_tolerance,
+              "patience": patience, "candidates": candidates, "require_converged": require_converged}
+    job = (str(out), task, action_mode, seed, pairs, search)
+    todo = (r for r in itertools.count() if r not in rounds)  # in order, filling any round an interruption left out
+
+    def record(entry: dict) -> None:
+        nonlocal total
+        rounds[entry["round"]] = entry
+        total += entry["transitions"]
         meta["rounds"] = [rounds[i] for i in sorted(rounds)]
+        meta["elapsed_s"] = elapsed_before + time.perf_counter() - t_call
         write_metadata(out, _summarise(meta))
-        bar.set_postfix(nodes=sum(x["expansions"] for x in meta["rounds"]),
-                        rate=f"{total / sum(x['wall_s'] for x in meta['rounds']):.1f} tr/s")
-        r += 1
+        bar.set_postfix(nodes=sum(x["expansions"] for x in meta["rounds"]))
+
+    if workers == 1:
+        while total < transitions:
+            r = next(todo)
+            bar.set_description(f"round {r}")
+            record(_run_round(*job, r, bar.update))
+    else:
+        _run_in_processes(job, todo, workers, lambda: total < transitions, record, bar)
     bar.close()
     meta["rounds"] = [rounds[i] for i in sorted(rounds)]
     meta = _summarise(meta, load_dataset(out, task, action_mode), gap_tolerance)
     write_metadata(out, meta)
     return meta
+
+
+def _run_round(out: str, task: str, action_mode: str, seed: int, pairs: int, search: dict, r: int,
+               progress=None) -> dict:
+    """Search round ``r`` (its pairs drawn from seed ``(seed, r)``), write its shard, and return its record."""
+    env = _env(task, seed, action_mode)
+    gen = torch.Generator().manual_seed(seed * 1_000_003 + r)
+    goals = env.task.sample_goal_states(pairs, gen)
+    targets = env.task.sample_initial_states(pairs, gen)
+    data, stats = beam_search(env, goals, targets, return_stats=True, progress=progress, generator=gen, **search)
+    write_shard(out, r, data)
+    return {
+        "round": r, "transitions": data.batch_size[0], "expansions": stats.expansions,
+        "candidates": stats.candidates, "wall_s": stats.wall_s, "reverse_s": stats.reverse_s,
+        "transitions_per_depth": stats.transitions_per_depth, "initial_rank": stats.initial_rank,
+        "best_rank": stats.best_rank, "depth_reached": stats.depth_reached,
+        "closed_fraction": stats.closed_fraction().tolist(),
+        "sqp_iterations_median": float(np.median(stats.iterations)),
+        "converged_fraction": len(stats.gaps) / max(stats.candidates, 1),
+    }
+
+
+@functools.cache
+def _env(task: str, seed: int, action_mode: str):
+    return rtg.make_env(task, seed=seed, action_mode=action_mode)
+
+
+_WORKER: dict = {}  # in a worker process: the queue its progress goes to, and the parent's pid
+
+
+def _start_worker(queue, parent: int) -> None:
+    _WORKER.update(queue=queue, parent=parent)
+
+
+def _run_round_reporting(job: tuple, r: int) -> dict:
+    """:func:`_run_round` in a worker process, its progress sent to the parent; the worker exits
+    once the parent is gone, however it ended."""
+
+    def report(n: int) -> None:
+        if os.getppid() != _WORKER["parent"]:
+            os._exit(1)
+        _WORKER["queue"].put(n)
+
+    return _run_round(*job, r, report)
+
+
+def _run_in_processes(job: tuple, todo, workers: int, short, record, bar) -> None:
+    """Rounds from ``todo`` in ``workers`` single-threaded processes while ``short()``, each finished
+    round passed to ``record`` (in the order they finish); once the target is reached the rounds
+    still running, all beyond it, are stopped (their partial work is not kept)."""
+    single = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
+    saved = {k: os.environ.get(k) for k in single}
+    os.environ.update(single)  # inherited by the spawned workers
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    try:
+        pool = context.Pool(workers, initializer=_start_worker, initargs=(queue, os.getpid()))
+        try:
+            running: dict = {}
+            while short():
+                while len(running) < workers:
+                    r = next(todo)
+                    running[r] = pool.apply_async(_run_round_reporting, (job, r))
+                    bar.set_description(f"rounds to {r}")
+                time.sleep(0.5)
+                while not queue.empty():
+                    bar.update(queue.get())
+                for r in [r for r, result in running.items() if result.ready()]:
+                    record(running.pop(r).get())
+        finally:
+            pool.terminate()
+            pool.join()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _summarise(meta: dict, data=None, gap_tolerance: float = 0.02) -> dict:
@@ -112,11 +199,12 @@ def _summarise(meta: dict, data=None, gap_tolerance: float = 0.02) -> dict:
         for d, n in enumerate(r["transitions_per_depth"]):
             per_depth += [0] * (d + 1 - len(per_depth))
             per_depth[d] += n
-    wall = sum(r["wall_s"] for r in rounds)
+    search = sum(r["wall_s"] for r in rounds)  # summed over the rounds, which may have run side by side
+    wall = meta.get("elapsed_s", search)
     expansions = sum(r["expansions"] for r in rounds)
     out = {**meta, "transitions": sum(r["transitions"] for r in rounds), "pairs": len(closed),
            "expansions": expansions, "wall_s": wall, "transitions_per_s": sum(r["transitions"] for r in rounds) / wall,
-           "wall_s_per_expansion": wall / max(expansions, 1), "transitions_per_depth": per_depth,
+           "wall_s_per_expansion": search / max(expansions, 1), "transitions_per_depth": per_depth,
            "closed_fraction_quantiles": _quantiles(closed)}
     if data is not None:
         gap = data["gap"][data["converged"]].double()
@@ -188,7 +276,7 @@ def summary_table(meta: dict) -> str:
         ("task", meta["task"]), ("transitions", meta["transitions"]), ("pairs searched", meta["pairs"]),
         ("nodes expanded", meta["expansions"]), ("wall time", f"{meta['wall_s']:.0f} s"),
         ("transitions / s", f"{meta['transitions_per_s']:.1f}"),
-        (f"wall s per expansion ({_per_node(meta)})", f"{meta['wall_s_per_expansion']:.2f}"),
+        (f"wall s per expansion in a round ({_per_node(meta)})", f"{meta['wall_s_per_expansion']:.2f}"),
         ("ending in the goal (reward 1)", f"{meta.get('reward_fraction', float('nan')):.1%}"),
         ("converged candidates", f"{meta.get('converged_fraction', float('nan')):.1%}"),
         ("closed fraction of r(s_T): q25 / median / q75", f"{q.get('q25', 0):.2f} / {q.get('q50', 0):.2f} / "

@@ -1,6 +1,7 @@
 """RTG beam search and its dataset: true transitions, monotone ranks, determinism, resumption."""
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -188,3 +189,22 @@ def test_resuming_gives_the_uninterrupted_dataset_and_wrong_task_is_refused(tmp_
         load_dataset(tmp_path / "whole")
     with pytest.raises(ValueError, match="other settings"):
         generate_dataset(tmp_path / "part", transitions=100, **{**opts, "breadth": 2})
+
+
+def test_rounds_searched_in_worker_processes_are_the_rounds_of_one_worker_and_gaps_are_filled(tmp_path):
+    opts = dict(task="gathering", breadth=1, depth=1, pairs=1, seed=3, progress=False)
+    one = generate_dataset(tmp_path / "one", transitions=100, **opts)
+    two = generate_dataset(tmp_path / "two", transitions=100, workers=2, **opts)
+    rounds = len(one["rounds"])
+    searched = [entry["round"] for entry in two["rounds"]]
+    assert abs(len(searched) - rounds) <= 1 and set(searched) <= set(range(rounds + 1))  # the first to finish
+    for r in set(searched) & set(range(rounds)):
+        a = TensorDict.load_memmap(tmp_path / "one" / "shards" / f"{r:05d}")
+        b = TensorDict.load_memmap(tmp_path / "two" / "shards" / f"{r:05d}")
+        assert (a == b).all()
+    assert two["elapsed_s"] > 0 and two["transitions_per_s"] == two["transitions"] / two["elapsed_s"]
+    before = load_dataset(tmp_path / "one")
+    shutil.rmtree(tmp_path / "one" / "shards" / "00001")  # a round lost between others (an interrupted worker)
+    refilled = generate_dataset(tmp_path / "one", transitions=100, **opts)
+    assert [r["round"] for r in refilled["rounds"]] == list(range(rounds))
+    assert (load_dataset(tmp_path / "one") == before).all()
