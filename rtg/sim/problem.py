@@ -199,19 +199,9 @@ class StepProblem:
         pair_hit = polygons_overlap(wi, sc.vertex_mask[i], wj, sc.vertex_mask[j])
         return hit.index_put((b,), pair_hit, accumulate=True)
 
-    def joint_residual(self, p: torch.Tensor) -> torch.Tensor:
-        """``(B, J)`` anchor separations of every hinge at poses ``p``."""
-        sc = self.scene
-        if not sc.joint_bodies.numel():
-            return p.new_zeros(p.shape[0], 0)
-        jb, (ja, jc) = self._joint_index(p.shape[0])
-        anchors = sc.joint_anchors.repeat(p.shape[0], 1, 1)
-        *_, res = hinge_stencils(p[jb, ja], anchors[:, 0], p[jb, jc], anchors[:, 1], 1.0, order=0)
-        return res.reshape(p.shape[0], -1)
-
     # ----------------------------------------------------------------------------------------
-    def _joint_index(self, batch: int | None = None):
-        B = self.batch if batch is None else batch
+    def _joint_index(self):
+        B = self.batch
         jbodies = self.scene.joint_bodies
         jb = torch.arange(B, device=jbodies.device).repeat_interleave(jbodies.shape[0])
         return jb, jbodies.repeat(B, 1).unbind(-1)

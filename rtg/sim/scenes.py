@@ -18,8 +18,10 @@ import torch
 
 from rtg.sim.geometry import Polygon, polygons_overlap, rectangle, regular_polygon, transform_points
 from rtg.sim.scene import Hinge, Scene
+from rtg.sim.terms.kinematics import world_offset
 
 __all__ = [
+    "hinge_separation",
     "PARKED",
     "hinged_chain",
     "mixed_scene",
@@ -58,6 +60,15 @@ def hinged_chain(links: int = 6, length: float = 0.9, width: float = 0.4) -> Sce
     rest[1:, 0] = torch.arange(links, dtype=torch.float64) * length
     joints = [Hinge(k, k + 1, ((k - 0.5) * length, 0.0)) for k in range(1, links)]
     return Scene(bodies, joints, rest_poses=rest)
+
+
+def hinge_separation(scene: Scene, state: torch.Tensor) -> torch.Tensor:
+    """``(B, J)`` distance between the two anchors of each hinge of ``scene`` at ``state (B, N, ≥3)``
+    (``J = 0`` without hinges)."""
+    joints, anchors = scene.joint_bodies, scene.joint_anchors.to(state.dtype)
+    p = state[..., :3]
+    r, _, _ = world_offset(p[:, joints[:, 0]], anchors[:, 0], p[:, joints[:, 1]], anchors[:, 1])
+    return r.norm(dim=-1)
 
 
 def overlapping_pairs(sim, state: torch.Tensor, clearance: float = 0.0) -> torch.Tensor:

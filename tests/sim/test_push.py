@@ -7,7 +7,7 @@ import torch
 
 from rtg.sim import Scene, Simulator, drive_pusher, polygons_overlap, push, pusher_start, rectangle, regular_polygon
 
-from rtg.sim.scenes import hinged_chain, mixed_scene, overlapping_pairs, random_placements
+from rtg.sim.scenes import hinge_separation, hinged_chain, mixed_scene, overlapping_pairs, random_placements
 
 f64 = torch.float64
 
@@ -122,9 +122,6 @@ def test_hinged_chain_stays_intact_and_free_of_overlaps():
     gen = torch.Generator().manual_seed(2)
     s = torch.zeros(64, 7, 6, dtype=f64)
     s[:, :, :3] = scene.rest_poses
-    from rtg.sim.problem import StepProblem
-
-    residual = lambda x: StepProblem(sim.tensors, sim.params, x[..., :3], x[..., :3], torch.zeros(x.shape[0], 3, dtype=f64)).joint_residual(x[..., :3])  # noqa: E731
     worst = 0.0
     for _ in range(6):
         body = torch.randint(1, 7, (64,), generator=gen)
@@ -132,7 +129,7 @@ def test_hinged_chain_stays_intact_and_free_of_overlaps():
         out = push(sim, s, body, angle)  # compiled backend (the torch one is matched in test_fast_push)
         s = out.state
         assert torch.isfinite(s).all() and not overlapping_pairs(sim, s).any(-1).any()
-        worst = max(worst, float(residual(s).max()))
+        worst = max(worst, float(hinge_separation(scene, s).max()))
     print(f"worst hinge residual after pushes: {worst:.2e}")
     assert worst < 1e-3
     assert (s[:, 1:, :2] - scene.rest_poses[1:, :2]).norm(dim=-1).max() > 0.5  # the chain did move

@@ -15,8 +15,7 @@ from typing import NamedTuple
 import torch
 
 from rtg.sim import Scene, Simulator
-from rtg.sim.scenes import PARKED, mixed_scene, overlapping_pairs, random_placements
-from rtg.sim.terms.kinematics import world_offset
+from rtg.sim.scenes import PARKED, hinge_separation, mixed_scene, overlapping_pairs, random_placements
 
 __all__ = ["HINGE_TOLERANCE", "GoalRegion", "ScatteredObjects", "Task", "uniform_in_disc"]
 
@@ -125,10 +124,7 @@ class Task(ABC):
 
     def hinge_separation(self, state: torch.Tensor) -> torch.Tensor:
         """``(B, J)`` distance between the two anchors of each hinge (``J = 0`` without hinges)."""
-        joints, anchors = self.scene.joint_bodies, self.scene.joint_anchors.to(state.dtype)
-        p = state[..., :3]
-        r, _, _ = world_offset(p[:, joints[:, 0]], anchors[:, 0], p[:, joints[:, 1]], anchors[:, 1])
-        return r.norm(dim=-1)
+        return hinge_separation(self.scene, state)
 
     def admissible(self, state: torch.Tensor) -> torch.Tensor:
         """``(B,)`` bool: whether each state is one the task's episodes can be in: no two bodies
