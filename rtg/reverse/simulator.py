@@ -17,6 +17,7 @@ from rtg.envs.dynamics import decode_discrete
 from rtg.envs.push_env import PushEnv
 from rtg.reverse.sqp import STATUS as SQP_STATUS
 from rtg.reverse.sqp import SQPOptions, StagedProblem, solve_sqp
+from rtg.reverse.shooting import HingeCoordinates, shoot
 from rtg.reverse.trajectory import PushTrajectory
 from rtg.sim import drive_pusher, pusher_start
 from rtg.sim.scenes import PARKED, overlapping_pairs
@@ -44,6 +45,10 @@ class ReverseSimulator:
             :mod:`rtg.reverse.trajectory`).
         settle: shooting rounds that refine the straight-push initial guess by simulating the push
             forward with only the pushed bodies (see ``_settled``); 0 keeps the straight guess.
+            Where the scene has hinges, the guess is shot in hinge coordinates instead
+            (:func:`rtg.reverse.shooting.shoot`, see ``_shot_chains``), for up to
+            ``chain_iterations`` Levenberg–Marquardt iterations from each of ``chain_slides``
+            (fractions of the pusher travel by which the chain is slid back to start).
 
     Example:
         >>> import torch, rtg
@@ -56,7 +61,8 @@ class ReverseSimulator:
     """
 
     def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float | None = None,
-                 backend: str = "auto", settle: int = 6):
+                 backend: str = "auto", settle: int = 6, chain_iterations: int = 60,
+                 chain_slides: tuple[float, ...] = (1.0, 0.6)):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":
@@ -70,6 +76,12 @@ class ReverseSimulator:
         if not isinstance(settle, int) or settle < 0:
             raise ValueError(f"settle must be an integer >= 0, got {settle!r}")
         self.backend, self.settle = backend, int(settle)
+        if not isinstance(chain_iterations, int) or chain_iterations < 0:
+            raise ValueError(f"chain_iterations must be an integer >= 0, got {chain_iterations!r}")
+        if not chain_slides or any(not 0 <= f <= 1 for f in chain_slides):
+            raise ValueError(f"chain_slides must be a non-empty tuple of fractions in [0, 1], got {chain_slides!r}")
+        self.chain_iterations, self.chain_slides = chain_iterations, tuple(float(f) for f in chain_slides)
+        self.coordinates = HingeCoordinates(env.sim.scene) if env.sim.scene.joint_bodies.numel() else None
 
     def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False) -> TensorDict:
         """Predecessors of ``state (..., N, 6)`` under ``action`` (``(...)`` discrete or ``(..., 4)`` continuous).
@@ -261,11 +273,55 @@ class ReverseSimulator:
         poses[:, :, 0, :2], poses[:, :, 0, 2] = path, 0.0
         v = problem.pack(poses, q)
         plausible = problem.valid(v, torch.arange(B))
-        if self.settle:
+        if self.coordinates is not None and self.chain_iterations:
+            settled, better = self._shot_chains(problem, end, pushed)
+        elif self.settle:
             settled, better = self._settled(problem, end, poses, pushed)
-            v[better] = settled[better]
-            plausible |= better
-        return v, plausible
+        else:
+            return v, plausible
+        v[better] = settled[better]
+        return v, plausible | better
+
+    def _shot_chains(self, problem: PushTrajectory, end: torch.Tensor, pushed: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The guess for scenes with hinges: the push shot from a closed chain (:mod:`rtg.reverse.shooting`).
+
+        The pushed bodies (with their chains) start slid back along the push by each fraction of
+        ``chain_slides`` of the pusher travel, and the shot with the smallest miss is kept: its
+        simulated trajectory, with the last stage set to the given end (the difference is the miss).
+        Returns the stage variables and whether a collision-free shot was found.
+        """
+        B, h, n = end.shape[0], problem.h, problem.bodies
+        pushed = self._with_chains(pushed)
+        K = len(self.chain_slides)
+        poses = end[:, :, :3].repeat(K, 1, 1)
+        slide = torch.tensor(self.chain_slides, dtype=end.dtype).repeat_interleave(B)
+        back = (slide * problem.displacement.norm(dim=-1).repeat(K))[:, None, None] * problem.direction.repeat(K, 1)[:, None]
+        poses[..., :2] -= back * pushed.repeat(K, 1)[..., None]
+        candidate = torch.arange(B).repeat(K)
+        template = end[:, :, :3].repeat(K, 1, 1)
+
+        def forward(z: torch.Tensor, rows: torch.Tensor):
+            p0 = self.coordinates.poses(z, template[rows])
+            b = candidate[rows]
+            state = torch.cat([p0, torch.zeros_like(p0)], -1)
+            q = problem.action_start(p0, b)
+            placed = state.clone()
+            placed[:, 0, :2] = q
+            clear = ~overlapping_pairs(self.sim, placed).any(-1)
+            traj = p0[:, None].expand(-1, h + 1, -1, -1).clone()
+            if clear.any():
+                traj[clear] = drive_pusher(self.sim, state[clear], q[clear], problem.displacement[b[clear]], h).trajectory
+            return traj, q, clear
+
+        shot = shoot(forward, self.coordinates.reduce(poses), end[:, :, :3].repeat(K, 1, 1), self.chain_iterations)
+        best = shot.miss.reshape(K, B).argmin(0) * B + torch.arange(B)
+        traj, start = shot.trajectory[best], shot.start[best]
+        miss = end[:, 1:, :3] - traj[:, -1, 1:]
+        miss[..., 2] = torch.atan2(torch.sin(miss[..., 2]), torch.cos(miss[..., 2]))
+        traj[:, :, 1:] += (torch.arange(h + 1, dtype=end.dtype) / h)[None, :, None, None] * miss[:, None]
+        v = problem.pack(traj, start)
+        return v, torch.isfinite(shot.miss[best]) & problem.valid(v, torch.arange(B))
 
     def _settled(self, problem: PushTrajectory, end: torch.Tensor, poses: torch.Tensor, pushed: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor]:

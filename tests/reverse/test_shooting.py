@@ -1,0 +1,66 @@
+"""Shooting in hinge coordinates (rtg.reverse.shooting) and the chain guess of the reverse simulator."""
+
+import pytest
+import torch
+
+import rtg
+from rtg.reverse import STATUS, ReverseSimulator
+from rtg.reverse.shooting import HingeCoordinates, shoot
+from rtg.sim.geometry import rectangle
+from rtg.sim.scene import Hinge, Scene
+from rtg.sim.scenes import hinge_separation, hinged_chain, pusher_polygon
+from tests.reverse.test_reverse import _chain_pushes
+
+f64 = torch.float64
+
+
+def test_hinge_coordinates_close_every_hinge_and_round_trip():
+    scene = hinged_chain(6)
+    coords = HingeCoordinates(scene)
+    assert coords.size == 3 + 5
+    z = torch.randn(32, coords.size, generator=torch.Generator().manual_seed(0), dtype=f64) * 3
+    p = coords.poses(z, torch.zeros(32, scene.num_bodies, 3, dtype=f64))
+    assert hinge_separation(scene, p).abs().max() < 1e-12  # exact geometry: the anchors coincide
+    assert torch.equal(coords.reduce(p), z)
+    goal = rtg.make_env("artmanip", seed=0).task.sample_goal_states(4, torch.Generator().manual_seed(1))
+    assert torch.allclose(coords.poses(coords.reduce(goal[..., :3]), goal[..., :3]), goal[..., :3], atol=1e-12)
+
+
+def test_hinge_coordinates_need_hinges_ordered_from_the_root():
+    bodies = [pusher_polygon()] + [rectangle(1.0, 0.4) for _ in range(3)]
+    rest = torch.zeros(4, 3, dtype=f64)
+    rest[1:, 0] = torch.tensor([0.0, 1.0, 2.0], dtype=f64)
+    outward_in = Scene(bodies, [Hinge(2, 3, (1.5, 0.0)), Hinge(1, 2, (0.5, 0.0))], rest_poses=rest)
+    with pytest.raises(ValueError, match="order the hinges"):
+        HingeCoordinates(outward_in)
+
+
+def test_shoot_solves_a_smooth_nonlinear_map_to_its_root():
+    # a made-up forward map with a known root: the end poses of coordinates A z + 0.3 sin(z)
+    coords = HingeCoordinates(hinged_chain(3))
+    gen = torch.Generator().manual_seed(0)
+    A = torch.eye(coords.size, dtype=f64) + 0.2 * torch.randn(coords.size, coords.size, generator=gen, dtype=f64)
+    template = torch.zeros(6, 4, 3, dtype=f64)
+
+    def forward(z, rows):
+        p = coords.poses(z @ A.T + 0.3 * torch.sin(z), template[rows])
+        return p[:, None].expand(-1, 3, -1, -1), torch.zeros(len(rows), 2, dtype=f64), torch.ones(len(rows), dtype=torch.bool)
+
+    root = torch.randn(6, coords.size, generator=gen, dtype=f64)
+    end, _, _ = forward(root, torch.arange(6))
+    shot = shoot(forward, root + 0.5 * torch.randn(root.shape, generator=gen, dtype=f64), end[:, -1], iterations=60)
+    assert (shot.miss < 1e-8).all()
+    assert (shot.z - root).abs().max() < 1e-6
+
+
+def test_chain_pushes_are_recovered_from_the_initial_guess():
+    # before the chain shot, 0 of these 16 pushes converged from the straight slide-back guess (it lies
+    # 1.6-2.2 from the true start); measured with it: 4 of 16, replaying onto the given state within 1e-9
+    env, s0, s1, problem, _, _ = _chain_pushes()
+    action = torch.randint(env.num_actions, (16,), generator=torch.Generator().manual_seed(4))
+    out = ReverseSimulator(env).reverse(s1, action)
+    converged = out["converged"]
+    assert int(converged.sum()) >= 3
+    assert (out["gap"][converged] < 1e-6).all()
+    assert env.task.admissible(out["prev_state"][converged]).all()
+    assert all(STATUS[i] in ("converged", "infeasible", "iteration_cap", "saddle") for i in out["status"].tolist())
