@@ -3,7 +3,8 @@
 What one iteration of ``recipes/train.py``'s inner loop costs apart from simulation: a batch from
 :class:`rtg.data.MixedReplayBuffer` (two prioritized sides, 50 / 50), one Double DQN gradient step
 (the paper's TD loss or ``--value-transform log``) and the priority write-back, for the paper's MLP
-``[512, 512, 128]`` and the object network (``--network objects``). Both buffers hold random-policy
+``[512, 512, 128]`` and the object network (``--network objects``), in float32 and with bfloat16 hidden
+layers (``--precision bfloat16``). Both buffers hold random-policy
 Gathering transitions (the cost does not depend on what they hold). All configurations are timed
 interleaved, round by round, so that load drifts hit them alike; medians are reported.
 
@@ -31,7 +32,8 @@ from rtg.data import MixedReplayBuffer, prioritized_buffer
 
 KEYS = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
         ("next", "terminated")]
-CONFIGS = [("mlp", "none"), ("mlp", "log"), ("objects", "none"), ("objects", "log")]
+CONFIGS = [(net, vt, precision) for precision in ("float32", "bfloat16")
+           for net, vt in (("mlp", "none"), ("mlp", "log"), ("objects", "none"), ("objects", "log"))]
 
 
 def random_transitions(env, steps: int) -> TensorDict:
@@ -57,7 +59,8 @@ def main() -> None:
     half = data.shape[0] // 2
     rb = MixedReplayBuffer(prioritized_buffer(half, data=data[:half]), prioritized_buffer(half, data=data[half:]),
                            0.5, batch_size=args.batch)
-    agents = {(net, vt): make_dqn(env, 0.8, value_transform=vt, architecture=net) for net, vt in CONFIGS}
+    agents = {(net, vt, precision): make_dqn(env, 0.8, value_transform=vt, architecture=net, precision=precision)
+              for net, vt, precision in CONFIGS}
     times = {key: {"sample": [], "gradient": [], "priority": []} for key in agents}
     for r in range(args.rounds + 1):  # round 0 warms up
         for key, agent in agents.items():
@@ -73,16 +76,20 @@ def main() -> None:
                     times[key][part].append(1e3 * dt)
 
     rows = []
-    print(f"{'network':>8} {'loss':>5} {'sample ms':>10} {'grad ms':>8} {'prio ms':>8} {'total ms':>9} {'× mlp':>6}")
-    for (net, vt), parts in times.items():
+    print(f"{'network':>8} {'loss':>5} {'precision':>9} {'sample ms':>10} {'grad ms':>8} {'prio ms':>8} "
+          f"{'total ms':>9} {'× mlp f32':>9}")
+    for (net, vt, precision), parts in times.items():
         med = {part: statistics.median(v) for part, v in parts.items()}
         total = sum(med.values())
-        rows.append({"network": net, "value_transform": vt, **{f"{k}_ms": v for k, v in med.items()}, "total_ms": total})
-    mlp_total = {row["value_transform"]: row["total_ms"] for row in rows if row["network"] == "mlp"}
+        rows.append({"network": net, "value_transform": vt, "precision": precision,
+                     **{f"{k}_ms": v for k, v in med.items()}, "total_ms": total})
+    mlp_total = {row["value_transform"]: row["total_ms"] for row in rows
+                 if row["network"] == "mlp" and row["precision"] == "float32"}
     for row in rows:
-        row["ratio_to_mlp"] = row["total_ms"] / mlp_total[row["value_transform"]]
-        print(f"{row['network']:>8} {row['value_transform']:>5} {row['sample_ms']:>10.2f} {row['gradient_ms']:>8.2f} "
-              f"{row['priority_ms']:>8.2f} {row['total_ms']:>9.2f} {row['ratio_to_mlp']:>6.2f}")
+        row["ratio_to_mlp_float32"] = row["total_ms"] / mlp_total[row["value_transform"]]
+        print(f"{row['network']:>8} {row['value_transform']:>5} {row['precision']:>9} {row['sample_ms']:>10.2f} "
+              f"{row['gradient_ms']:>8.2f} {row['priority_ms']:>8.2f} {row['total_ms']:>9.2f} "
+              f"{row['ratio_to_mlp_float32']:>9.2f}")
     out = Path(__file__).parent / "results" / "train_step.json"
     out.write_text(json.dumps({"batch": args.batch, "rounds": args.rounds, "torch": torch.__version__,
                                "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),

@@ -38,7 +38,8 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, VALUE_TRANSFORMS, StartCurriculum,
+from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, PRECISIONS, RETURN_BOUND_KEY, VALUE_TRANSFORMS,
+                       StartCurriculum,
                        backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql, make_dqn, make_td3,
                        random_transitions, rcg_stages, scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
@@ -97,6 +98,7 @@ class Config:
     hidden: str = "512,512,128"
     network: str = "mlp"  # DQN / DDQN: "mlp" (the paper's) | "objects" (one head shared by all objects)
     layer_norm: bool = False  # DQN / DDQN: LayerNorm after every hidden layer (RLPD's critic; not in the paper)
+    precision: str = "float32"  # DQN / DDQN: "float32" | "bfloat16" (hidden layers in bfloat16, output layer float32)
     bc_weight: float = 0.0  # TD3: > 0 adds TD3+BC's cloning term on the offline rows (2.5 in Fujimoto & Gu; not in the paper)
     out: str = "results"
     stop_after: int = 0  # >0: stop at the first checkpoint past this many interactions (rerun to resume)
@@ -115,7 +117,8 @@ def parse() -> Config:
     checks = [("task", cfg.task in rtg.TASKS, rtg.TASKS), ("algo", cfg.algo in ALGOS, ALGOS),
               ("method", cfg.method in METHODS, METHODS), ("loss", cfg.loss in LOSS_FUNCTIONS, LOSS_FUNCTIONS),
               ("value_transform", cfg.value_transform in VALUE_TRANSFORMS, VALUE_TRANSFORMS),
-              ("network", cfg.network in ARCHITECTURES, ARCHITECTURES)]
+              ("network", cfg.network in ARCHITECTURES, ARCHITECTURES),
+              ("precision", cfg.precision in PRECISIONS, PRECISIONS)]
     for name, ok, allowed in checks:
         if not ok:
             parser.error(f"--{name.replace('_', '-')} must be one of {allowed}, got {getattr(cfg, name)!r}")
@@ -123,8 +126,9 @@ def parse() -> Config:
         parser.error(f"--algo td3 runs --method {' / '.join(TD3_METHODS)}; {cfg.method!r} needs discrete pushes")
     if not (cfg.priority_alpha >= 0 and 0 <= cfg.priority_beta <= 1 and cfg.max_grad_norm >= 0):
         parser.error("--priority-alpha and --max-grad-norm must be >= 0 and --priority-beta in [0, 1]")
-    if (cfg.network != "mlp" or cfg.layer_norm) and (cfg.algo == "td3" or cfg.method in OFFLINE_METHODS):
-        parser.error("--network and --layer-norm shape the DQN / DDQN Q network; "
+    if (cfg.network != "mlp" or cfg.layer_norm or cfg.precision != "float32") and (
+            cfg.algo == "td3" or cfg.method in OFFLINE_METHODS):
+        parser.error("--network, --layer-norm and --precision shape the DQN / DDQN Q network; "
                      "not for --algo td3 or --method bc / cql")
     if cfg.bc_weight and not (cfg.algo == "td3" and cfg.method in REPLAY_METHODS):
         parser.error(f"--bc-weight needs --algo td3 and a method with offline data ({' / '.join(REPLAY_METHODS)})")
@@ -198,7 +202,7 @@ def train(cfg: Config) -> Path:
                          target_update_interval=cfg.target_update_interval, loss_function=cfg.loss,
                          max_grad_norm=cfg.max_grad_norm, value_transform=cfg.value_transform,
                          floor_pushes=cfg.floor_pushes, layer_norm=cfg.layer_norm,
-                         architecture=cfg.network)
+                         architecture=cfg.network, precision=cfg.precision)
 
     # ---- resume
     ckpt_path = run / "checkpoint.pt"

@@ -19,7 +19,7 @@ from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate, LossModule, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 
-from rtg.algos.networks import ObjectQNetwork
+from rtg.algos.networks import BFloat16Hidden, ObjectQNetwork
 from rtg.envs.push_env import PushEnv
 
 __all__ = ["ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS", "DQNAgent",
@@ -34,6 +34,7 @@ LOSS_FUNCTIONS = ("l2", "smooth_l1")
 RETURN_BOUND_KEY = "return_lower_bound"
 VALUE_TRANSFORMS = ("none", "log")
 ARCHITECTURES = ("mlp", "objects")
+PRECISIONS = ("float32", "bfloat16")
 METHODS = ("rtg", "vanilla", "iher", "random", "rtg_dr", "rcg", "backplay", "bc", "cql", "scripted")
 
 
@@ -150,7 +151,7 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
              eps_init: float = 1.0, eps_end: float = 0.05, eps_steps: int = 35_000,
              target_update_interval: int = 2_500, loss_function: str = "l2", max_grad_norm: float = 0.0,
              value_transform: str = "none", floor_pushes: int = 0, layer_norm: bool = False,
-             architecture: str = "mlp") -> DQNAgent:
+             architecture: str = "mlp", precision: str = "float32") -> DQNAgent:
     """A DQN (``double=False``) or Double DQN agent for a discrete-action env.
 
     Args:
@@ -169,6 +170,7 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
             floor, ``γ^floor_pushes`` (0: the env's horizon).
         layer_norm: LayerNorm after every hidden layer of the Q network (:func:`q_network`).
         architecture: ``"mlp"`` or ``"objects"`` (:func:`q_network`).
+        precision: ``"float32"`` or ``"bfloat16"`` (hidden layers in bfloat16, :func:`q_network`).
 
     Example:
         >>> import rtg
@@ -189,7 +191,7 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
         raise ValueError("value_transform='log' needs double=True and gamma > 0")
     if floor_pushes < 0 or (floor_pushes and value_transform != "log"):
         raise ValueError(f"floor_pushes must be >= 0 and is for value_transform='log' only, got {floor_pushes}")
-    qnet = q_network(env, num_cells, layer_norm, architecture)
+    qnet = q_network(env, num_cells, layer_norm, architecture, precision)
     if value_transform == "log":
         floor = (floor_pushes or env.horizon) * math.log(gamma)
         with torch.no_grad():  # start pessimistic, as Q = 0 does: values rise from the reward, one push per backup
@@ -203,7 +205,7 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
 
 
 def q_network(env: PushEnv, num_cells=(512, 512, 128), layer_norm: bool = False,
-              architecture: str = "mlp") -> QValueActor:
+              architecture: str = "mlp", precision: str = "float32") -> QValueActor:
     """The network from observations to one value per discrete push, as a greedy TorchRL Q actor.
 
     Args:
@@ -214,11 +216,16 @@ def q_network(env: PushEnv, num_cells=(512, 512, 128), layer_norm: bool = False,
             critic (Ball et al., 2023), which bounds how far values extrapolate beyond the data.
         architecture: ``"mlp"`` (the paper's flat MLP) or ``"objects"``
             (:class:`rtg.algos.networks.ObjectQNetwork`, one head shared by every object).
+        precision: ``"float32"``, or ``"bfloat16"``: the hidden layers run in bfloat16 and the
+            output layer in float32 (:class:`rtg.algos.networks.BFloat16Hidden`; parameters stay
+            float32).
     """
     if env.action_mode != "discrete":
         raise ValueError("a Q network needs a discrete-action env (action_mode='discrete')")
     if architecture not in ARCHITECTURES:
         raise ValueError(f"architecture must be one of {ARCHITECTURES}, got {architecture!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if architecture == "objects":
         if layer_norm:
             raise ValueError("layer_norm applies to architecture='mlp' only")
@@ -228,6 +235,8 @@ def q_network(env: PushEnv, num_cells=(512, 512, 128), layer_norm: bool = False,
             if layer_norm else {}
         net = MLP(in_features=env.task.observation_size, out_features=env.num_actions, num_cells=list(num_cells),
                   activation_class=torch.nn.ReLU, **norm)
+    if precision == "bfloat16":
+        net = BFloat16Hidden(net)
     return QValueActor(net, in_keys=["observation"], spec=env.action_spec_unbatched)
 
 

@@ -15,7 +15,7 @@ from torch.nn import functional as F
 
 from rtg.envs.dynamics import DIRECTIONS
 
-__all__ = ["ObjectQNetwork"]
+__all__ = ["BFloat16Hidden", "ObjectQNetwork"]
 
 
 class ObjectQNetwork(nn.Module):
@@ -45,6 +45,14 @@ class ObjectQNetwork(nn.Module):
                                   nn.Linear(width, DIRECTIONS))
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.output(self.hidden(observation))
+
+    def output(self, hidden: torch.Tensor) -> torch.Tensor:
+        """The last layer: ``(..., N, width)`` hidden features to ``(..., 8 N)`` push values."""
+        return self.head[-1](hidden).flatten(-2)  # object i's direction j at 8 i + j
+
+    def hidden(self, observation: torch.Tensor) -> torch.Tensor:
+        """``(..., N, width)`` features of each object's pushes, before the last layer."""
         objects = observation.unflatten(-1, (self.num_objects, self.features))
         slots = self.slots.expand(*objects.shape[:-1], self.num_objects)
         h = self.encoder(torch.cat([objects, slots], -1))  # (..., N, width)
@@ -53,5 +61,44 @@ class ObjectQNetwork(nn.Module):
         # taken once per scene instead of once per object (1.4x faster forward + backward at N = 6).
         join, width = self.head[0], h.shape[-1]
         scene = F.linear(context, join.weight[:, width:], join.bias).unsqueeze(-2)
-        q = self.head[1:](F.linear(h, join.weight[:, :width]) + scene)
-        return q.flatten(-2)  # (..., N · 8): object i's direction j at 8 i + j
+        return self.head[1:-1](F.linear(h, join.weight[:, :width]) + scene)
+
+
+class BFloat16Hidden(nn.Module):
+    """A Q network whose hidden layers run in bfloat16 (autocast) and whose last layer runs in float32.
+
+    The parameters stay float32 (autocast casts them per matrix product, and their gradients
+    accumulate in float32); only the hidden activations are rounded to bfloat16's 8-bit mantissa.
+    The values come out of a float32 layer, so they keep float32 resolution: a log-Q of −13 is
+    represented to ~1e-6, where bfloat16 would round it to 0.06, a quarter of the action gap
+    log 0.8 = −0.22. On CPUs with AMX (or AVX-512 BF16) and on GPUs the products run about twice as
+    fast (``bench/train_step.py``).
+
+    Args:
+        net: an :class:`ObjectQNetwork`, or an ``nn.Sequential`` whose last module is its output layer
+            (as TorchRL's ``MLP``).
+
+    Example:
+        >>> import torch
+        >>> net = BFloat16Hidden(ObjectQNetwork(num_objects=6, width=32))
+        >>> net(torch.randn(5, 24)).dtype
+        torch.float32
+    """
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        if not isinstance(net, (ObjectQNetwork, nn.Sequential)):
+            raise TypeError(f"net must be an ObjectQNetwork or an nn.Sequential, got {type(net).__name__}")
+        self.net = net
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(observation.device.type, dtype=torch.bfloat16):
+            h = self._hidden(observation)
+        return self.net.output(h.float()) if isinstance(self.net, ObjectQNetwork) else self.net[-1](h.float())
+
+    def _hidden(self, x: torch.Tensor) -> torch.Tensor:
+        if isinstance(self.net, ObjectQNetwork):
+            return self.net.hidden(x)
+        for layer in list(self.net)[:-1]:  # (slicing would rebuild a TorchRL MLP through its constructor)
+            x = layer(x)
+        return x

@@ -1,5 +1,7 @@
 """The object-centric Q network: action layout, weight sharing across objects, and its options."""
 
+import math
+
 import pytest
 import torch
 
@@ -53,3 +55,24 @@ def test_the_factored_forward_equals_the_head_on_concatenated_features():
     context = torch.cat([h.mean(-2), h.amax(-2)], -1).unsqueeze(-2).expand(7, 5, 64)
     expected = net.head(torch.cat([h, context], -1)).flatten(-2)
     assert torch.allclose(net(obs), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("architecture", ["mlp", "objects"])
+def test_bfloat16_hidden_layers_track_float32_and_keep_float32_values(architecture):
+    env = rtg.make_env("gathering", num_envs=64, seed=0)
+    torch.manual_seed(0)
+    full = make_dqn(env, 0.8, num_cells=(64, 64), value_transform="log", architecture=architecture)
+    mixed = make_dqn(env, 0.8, num_cells=(64, 64), value_transform="log", architecture=architecture,
+                     precision="bfloat16")
+    mixed.qnet.module[0].module.net.load_state_dict(full.qnet.module[0].module.state_dict())  # the same weights
+    obs = env.reset()["observation"]
+    u, u_mixed = (a.qnet.module[0].module(obs) for a in (full, mixed))
+    assert u_mixed.dtype == torch.float32
+    assert (u_mixed - u).abs().max() < 0.05  # bfloat16 activations: ~3 significant digits in the hidden layers
+    assert (u_mixed - u).abs().max() > 0  # ... which did run in bfloat16
+    output = [m for m in mixed.qnet.modules() if isinstance(m, torch.nn.Linear)][-1]
+    assert output.bias.dtype == torch.float32 and torch.allclose(output.bias, torch.tensor(60 * math.log(0.8)))
+    (u_mixed ** 2).mean().backward()
+    assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in mixed.qnet.parameters())
+    with pytest.raises(ValueError, match="precision"):
+        make_dqn(env, 0.8, precision="float16")

@@ -41,6 +41,9 @@ def test_each_loss_decreases_on_a_fixed_batch():
                                                      loss_function="smooth_l1", max_grad_norm=1.0),
               "ddqn-log-value": lambda: make_dqn(env, 0.8, 1e-3, num_cells=(64,), target_update_interval=10_000,
                                                  value_transform="log"),
+              "ddqn-log-objects-bfloat16": lambda: make_dqn(env, 0.8, 1e-3, num_cells=(64,), value_transform="log",
+                                                            target_update_interval=10_000, architecture="objects",
+                                                            precision="bfloat16"),
               "cql": lambda: make_cql(env, 0.8, 1e-3, num_cells=(64,), target_update_interval=10_000),
               "bc": lambda: make_bc(env, 1e-3, num_cells=(64,))}
     for name, make in makers.items():
