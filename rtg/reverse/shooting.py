@@ -73,16 +73,19 @@ class HingeCoordinates:
         return torch.cat([poses[:, self.roots].flatten(1), poses[:, self.hinged, 2]], -1)
 
     def poses(self, z: torch.Tensor, template: torch.Tensor) -> torch.Tensor:
-        """Poses ``(B, N, 3)`` of coordinates ``z (B, size)``; the pusher's row is copied from ``template``."""
-        p = template[..., :3].to(z.dtype).clone()
+        """Poses ``(B, N, 3)`` of coordinates ``z (B, size)``; the pusher's row is copied from
+        ``template``. Out of place, so it is differentiable in ``z``."""
         r = self.roots.numel()
-        p[:, self.roots] = z[:, :3 * r].unflatten(-1, (r, 3))
-        p[:, self.hinged, 2] = z[:, 3 * r:]
+        pose = {0: template[:, 0, :3].to(z.dtype)}
+        for k, b in enumerate(self.roots.tolist()):
+            pose[b] = z[:, 3 * k:3 * k + 3]
+        angle = dict(zip(self.hinged.tolist(), z[:, 3 * r:].unbind(-1)))
         anchors = self.anchors.to(z.dtype)
         for j, (a, b) in enumerate(self.joints.tolist()):
-            world = p[:, a, :2] + _rotate(p[:, a, 2], anchors[j, 0].expand(z.shape[0], 2))
-            p[:, b, :2] = world - _rotate(p[:, b, 2], anchors[j, 1].expand(z.shape[0], 2))
-        return p
+            world = pose[a][:, :2] + _rotate(pose[a][:, 2], anchors[j, 0].expand(z.shape[0], 2))
+            centre = world - _rotate(angle[b], anchors[j, 1].expand(z.shape[0], 2))
+            pose[b] = torch.cat([centre, angle[b][:, None]], -1)
+        return torch.stack([pose[b] for b in range(len(pose))], 1)
 
 
 class Shot(NamedTuple):
@@ -97,15 +100,20 @@ class Shot(NamedTuple):
 
 # forward(z, rows) -> (trajectory (b, h+1, N, 3), pusher start (b, 2), valid (b,)) of candidates `rows`
 Forward = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+# jacobian(z, trajectory, start, rows) -> (b, N-1, 3, m): ∂(objects' end poses)/∂z of those pushes
+Jacobian = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int = 60, tolerance: float = 1e-9,
           window: int = 10, length_scale: float = 0.5, max_step: float = 0.5, fd_step: float = 1e-6,
-          history: list[torch.Tensor] | None = None) -> Shot:
-    """Levenberg–Marquardt with Broyden updates on ``z`` so that ``forward`` ends at ``end``.
+          jacobian: Jacobian | None = None, history: list[torch.Tensor] | None = None) -> Shot:
+    """Levenberg–Marquardt on ``z`` so that ``forward`` ends at ``end``.
 
     Args:
         forward: simulates the pushes of candidates ``rows`` from coordinates ``z (b, m)``.
+        jacobian: the pushes' exact Jacobian, evaluated at every new iterate; None: finite
+            differences (``fd_step``), refreshed where steps keep failing and otherwise kept current
+            by Broyden's rank-one update.
         z: ``(B, m)`` starting coordinates.
         end: ``(B, N, 3)`` poses the pushes must end at (the pusher's row is not compared).
         iterations: LM iterations at most.
@@ -128,6 +136,10 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
         turn = torch.atan2(torch.sin(d[..., 2]), torch.cos(d[..., 2])) * length_scale
         return torch.cat([d[..., :2].flatten(1), turn], -1)
 
+    def residual_jacobian(zr: torch.Tensor, traj: torch.Tensor, st: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        d_end = jacobian(zr, traj, st, rows)  # (b, N-1, 3, m), rows ordered as residual()'s
+        return torch.cat([d_end[..., :2, :].flatten(1, 2), length_scale * d_end[..., 2, :]], 1)
+
     def evaluate(zr: torch.Tensor, rows: torch.Tensor):
         traj, start, valid = forward(zr, rows)
         r = residual(traj, rows)
@@ -148,7 +160,9 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
             reference = cost.clone()
         going = torch.isfinite(cost) & (cost > tolerance ** 2) & ~stalled
         rows = (going & refresh).nonzero().squeeze(-1)
-        if rows.numel():  # finite differences, all candidates' m perturbations in one batch
+        if rows.numel() and jacobian is not None:
+            jac[rows] = residual_jacobian(z[rows], trajectory[rows], start[rows], rows)
+        elif rows.numel():  # finite differences, all candidates' m perturbations in one batch
             zz = (z[rows, None] + fd_step * eye).flatten(0, 1)
             traj, _, _ = forward(zz, rows.repeat_interleave(m))
             rr = residual(traj, rows.repeat_interleave(m)).unflatten(0, (rows.numel(), m))
@@ -163,10 +177,14 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
         step = step * (max_step / step.abs().amax(-1, keepdim=True).clamp(min=max_step))
         traj, st, rn, cn = evaluate(z[rows] + step, rows)
         better = cn < cost[rows]
-        tried = torch.isfinite(cn)  # Broyden: the secant along the step, taken or not
-        secant = ((rn - rr) - (Jr @ step[..., None])[..., 0])[..., None] * step[:, None] / step.pow(2).sum(-1)[:, None, None]
-        jac[rows] = torch.where(tried[:, None, None], Jr + secant, Jr)
-        refresh[rows] = ~better & (damping[rows] > 1e-2)  # differences again where steps keep failing
+        if jacobian is not None:
+            refresh[rows] = better  # the exact Jacobian at each new iterate
+        else:
+            tried = torch.isfinite(cn)  # Broyden: the secant along the step, taken or not
+            secant = (((rn - rr) - (Jr @ step[..., None])[..., 0])[..., None] * step[:, None]
+                      / step.pow(2).sum(-1)[:, None, None])
+            jac[rows] = torch.where(tried[:, None, None], Jr + secant, Jr)
+            refresh[rows] = ~better & (damping[rows] > 1e-2)  # differences again where steps keep failing
         won = rows[better]
         z[won], r[won], cost[won] = z[won] + step[better], rn[better], cn[better]
         trajectory[won], start[won] = traj[better], st[better]

@@ -199,6 +199,28 @@ class PushTrajectory:
             prev = prev.masked_fill(self.pinned[None, :-1, None, :], 0.0)
         return StageJacobians(value, own, prev)
 
+    def push_sensitivity(self, v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """``(b, 3N, 3(N-1))`` ∂p_h/∂p_0 of the forward push along trajectory ``v``, for the objects'
+        start poses, with the pusher placed by the action's start rule as they move.
+
+        Each sub-step's conditions Λ_k(p_k; p_{k-1}, q) = 0 define p_k implicitly, so
+        dp_k = −(∂Λ_k/∂p_k)⁻¹ (∂Λ_k/∂p_{k-1} dp_{k-1} + ∂Λ_k/∂q dq), chained from dp_0 (the objects'
+        identity, and the pusher at q). Exact where ``v`` satisfies the conditions (a simulated push).
+        """
+        B, h, N = v.shape[0], self.h, self.bodies
+        p, q = self.poses(v), v[..., 3 * N:]
+        _, d_start = self._start_and_jacobian(p[:, 0], idx, True)
+        d_q = d_start[:, :, 3:]  # (b, 2, 3(N-1)): the start moves with the objects, not with the pusher
+        _, d_next, d_cur, d_ctrl = self._stage_rows(p, q, idx, True)
+        n = 3 * N
+        d_next, d_cur, d_ctrl = d_next.reshape(B, h, n, n), d_cur.reshape(B, h, n, n), d_ctrl.reshape(B, h, n, 2)
+        dp = v.new_zeros(B, n, n - 3)
+        dp[:, 3:] = torch.eye(n - 3, dtype=v.dtype)
+        dp[:, :2] = d_q
+        for k in range(h):
+            dp = -torch.linalg.solve(d_next[:, k], d_cur[:, k] @ dp + d_ctrl[:, k] @ d_q)
+        return dp
+
     def _stage_rows(self, p: torch.Tensor, q: torch.Tensor, idx: torch.Tensor, jacobians: bool):
         """Λ_k of sub-steps 1..h and (with ``jacobians``) ∂Λ_k/∂p_k, ∂Λ_k/∂p_{k-1}, ∂Λ_k/∂q."""
         if self.compiled is not None:

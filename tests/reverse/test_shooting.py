@@ -6,6 +6,7 @@ import torch
 import rtg
 from rtg.reverse import STATUS, ReverseSimulator
 from rtg.reverse.shooting import HingeCoordinates, shoot
+from rtg.sim import drive_pusher, pusher_start
 from rtg.sim.geometry import rectangle
 from rtg.sim.scene import Hinge, Scene
 from rtg.sim.scenes import hinge_separation, hinged_chain, pusher_polygon
@@ -35,32 +36,59 @@ def test_hinge_coordinates_need_hinges_ordered_from_the_root():
         HingeCoordinates(outward_in)
 
 
-def test_shoot_solves_a_smooth_nonlinear_map_to_its_root():
+@pytest.mark.parametrize("exact", [False, True])
+def test_shoot_solves_a_smooth_nonlinear_map_to_its_root(exact):
     # a made-up forward map with a known root: the end poses of coordinates A z + 0.3 sin(z)
     coords = HingeCoordinates(hinged_chain(3))
     gen = torch.Generator().manual_seed(0)
     A = torch.eye(coords.size, dtype=f64) + 0.2 * torch.randn(coords.size, coords.size, generator=gen, dtype=f64)
     template = torch.zeros(6, 4, 3, dtype=f64)
 
+    def end_poses(z, rows):
+        return coords.poses(z @ A.T + 0.3 * torch.sin(z), template[rows])
+
     def forward(z, rows):
-        p = coords.poses(z @ A.T + 0.3 * torch.sin(z), template[rows])
+        p = end_poses(z, rows)
         return p[:, None].expand(-1, 3, -1, -1), torch.zeros(len(rows), 2, dtype=f64), torch.ones(len(rows), dtype=torch.bool)
+
+    def jacobian(z, traj, start, rows):  # (b, N-1, 3, m) by autograd, row by row
+        return torch.stack([torch.autograd.functional.jacobian(lambda x: end_poses(x[None], r[None])[0, 1:], x)
+                            for x, r in zip(z, rows)])
 
     root = torch.randn(6, coords.size, generator=gen, dtype=f64)
     end, _, _ = forward(root, torch.arange(6))
-    shot = shoot(forward, root + 0.5 * torch.randn(root.shape, generator=gen, dtype=f64), end[:, -1], iterations=60)
+    shot = shoot(forward, root + 0.5 * torch.randn(root.shape, generator=gen, dtype=f64), end[:, -1], iterations=60,
+                 jacobian=jacobian if exact else None)
     assert (shot.miss < 1e-8).all()
     assert (shot.z - root).abs().max() < 1e-6
 
 
+def test_push_sensitivity_matches_finite_differences_of_the_push():
+    env, s0, _, problem, v, converged = _chain_pushes(count=3)
+    assert converged.all()
+    exact = problem.push_sensitivity(v, torch.arange(3))  # (3, 3N, 3(N-1))
+    eps, columns = 1e-4, []
+    for j in range(exact.shape[-1]):
+        ends = []
+        for sign in (1.0, -1.0):
+            state = s0.clone()
+            state[:, 1 + j // 3, j % 3] += sign * eps
+            start = pusher_start(env.sim, state, problem.body, problem.direction)
+            ends.append(drive_pusher(env.sim, state, start, problem.displacement, problem.h).trajectory[:, -1].flatten(1))
+        columns.append((ends[0] - ends[1]) / (2 * eps))
+    fd = torch.stack(columns, -1)
+    assert exact.abs().max() > 0.5  # the push carries the chain: far from a zero map
+    assert (fd - exact).abs().max() < 1e-3  # measured 6e-4 (the forward solves' own tolerance shows in the differences)
+
+
 def test_chain_pushes_are_recovered_from_the_initial_guess():
     # before the chain shot, 0 of these 16 pushes converged from the straight slide-back guess (it lies
-    # 1.6-2.2 from the true start); measured with it: 4 of 16, replaying onto the given state within 1e-9
+    # 1.6-2.2 from the true start); measured with it: 6 of 16, replaying onto the given state within 2e-8
     env, s0, s1, problem, _, _ = _chain_pushes()
     action = torch.randint(env.num_actions, (16,), generator=torch.Generator().manual_seed(4))
     out = ReverseSimulator(env).reverse(s1, action)
     converged = out["converged"]
-    assert int(converged.sum()) >= 3
+    assert int(converged.sum()) >= 5
     assert (out["gap"][converged] < 1e-6).all()
     assert env.task.admissible(out["prev_state"][converged]).all()
     assert all(STATUS[i] in ("converged", "infeasible", "iteration_cap", "saddle") for i in out["status"].tolist())
