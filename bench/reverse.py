@@ -8,7 +8,9 @@ state per task runs first (warm-up: numba's cached kernels load, thread pools st
 ms per candidate, converged / infeasible / iteration-cap / saddle counts, SQP iterations of converged
 candidates (median, max), constraint violation and replay gap (median over converged), and
 whether any predecessor overlaps or is non-finite, and how many converged ones are not admissible
-states (`Task.admissible`: a chain with an open hinge). (The block-tridiagonal solver itself is
+states (`Task.admissible`: a chain with an open hinge), and how many candidates, converged or not,
+replay within the beam search's gap tolerance 0.02 from a valid push at an admissible predecessor
+(``≤ 0.02``: what ``beam_search(require_converged=False)`` may expand). (The block-tridiagonal solver itself is
 benchmarked by ``bench/linalg.py``.)
 
 With ``--action-mode continuous`` each expansion is instead 48 sampled object-relative pushes
@@ -45,6 +47,7 @@ from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
 from rtg.search import sample_pushes
 
 CANDIDATES = 48  # per expansion in continuous mode, as in the discrete one
+GAP_TOLERANCE = 0.02  # the beam search's default
 
 
 def expansion(task: str, goal_seeds: list[int], max_iterations: int, action_mode: str = "discrete") -> dict:
@@ -75,6 +78,9 @@ def expansion(task: str, goal_seeds: list[int], max_iterations: int, action_mode
         "gap_median": med(out["gap"][conv]), "gap_max": float(out["gap"][conv].max()) if conv.any() else None,
         "overlapping_predecessors": int(env.task.overlaps(out["prev_state"]).sum()),
         "inadmissible_converged": int((conv & ~env.task.admissible(out["prev_state"])).sum()),  # e.g. torn chains
+        # what the beam search may expand with require_converged=False: valid, admissible, replayed within 0.02
+        "replayed_within_tolerance": int((out["push_valid"] & env.task.admissible(out["prev_state"])
+                                          & (out["gap"] <= GAP_TOLERANCE)).sum()),
         "non_finite": bool(~torch.isfinite(out["prev_state"]).all()),
     }
 
@@ -145,7 +151,7 @@ def main() -> None:
     rows = []
     print(f"{args.action_mode} actions")
     print(f"{'task':>10} {'goals':>7} {'s / 48':>7} {'ms/cand':>8} {'conv':>5} {'infeas':>6} {'cap':>4} {'saddle':>6} "
-          f"{'its med':>7} {'gap med':>9} {'overlap':>7} {'torn':>6}")
+          f"{'its med':>7} {'gap med':>9} {'overlap':>7} {'torn':>6} {'≤ 0.02':>6}")
     for task in args.tasks:
         expansion(task, [10_000], args.max_iterations, args.action_mode)  # warm-up, untimed
         runs = [[g] for g in range(args.goals)] + ([list(range(args.batch))] if args.batch > 1 else [])
@@ -157,7 +163,8 @@ def main() -> None:
             goals = str(seeds[0]) if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]}"
             print(f"{task:>10} {goals:>7} {r['wall_s_per_expansion']:>7.2f} {r['ms_per_candidate']:>8.1f} "
                   f"{r['converged']:>5} {r['infeasible']:>6} {r['iteration_cap']:>4} {r['saddle']:>6} {its:>7} {gap:>9} "
-                  f"{r['overlapping_predecessors']:>7} {r['inadmissible_converged']:>6}", flush=True)
+                  f"{r['overlapping_predecessors']:>7} {r['inadmissible_converged']:>6} "
+                  f"{r['replayed_within_tolerance']:>6}", flush=True)
     command = (f"python bench/reverse.py --tasks {' '.join(args.tasks)} --goals {args.goals} --batch {args.batch} "
                f"--max-iterations {args.max_iterations} --action-mode {args.action_mode}")
     report = {"command": command, "machine": platform.processor() or platform.machine(), "results": rows}

@@ -48,7 +48,9 @@ class ReverseSimulator:
             Where the scene has hinges, the guess is shot in hinge coordinates instead
             (:func:`rtg.reverse.shooting.shoot`, see ``_shot_chains``), for up to
             ``chain_iterations`` Levenberg–Marquardt iterations from each of ``chain_slides``
-            (fractions of the pusher travel by which the chain is slid back to start).
+            (fractions of the pusher travel by which the chain is slid back to start) and, with
+            ``chain_back_push`` (discrete pushes), from where pushing the given state back (the same
+            body, the opposite direction) leaves the chain.
 
     Example:
         >>> import torch, rtg
@@ -62,7 +64,7 @@ class ReverseSimulator:
 
     def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float | None = None,
                  backend: str = "auto", settle: int = 6, chain_iterations: int = 60,
-                 chain_slides: tuple[float, ...] = (1.0, 0.6)):
+                 chain_slides: tuple[float, ...] = (1.0, 0.6), chain_back_push: bool = True):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":
@@ -81,6 +83,7 @@ class ReverseSimulator:
         if not chain_slides or any(not 0 <= f <= 1 for f in chain_slides):
             raise ValueError(f"chain_slides must be a non-empty tuple of fractions in [0, 1], got {chain_slides!r}")
         self.chain_iterations, self.chain_slides = chain_iterations, tuple(float(f) for f in chain_slides)
+        self.chain_back_push = bool(chain_back_push)
         self.coordinates = HingeCoordinates(env.sim.scene) if env.sim.scene.joint_bodies.numel() else None
 
     def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False) -> TensorDict:
@@ -287,17 +290,25 @@ class ReverseSimulator:
         """The guess for scenes with hinges: the push shot from a closed chain (:mod:`rtg.reverse.shooting`).
 
         The pushed bodies (with their chains) start slid back along the push by each fraction of
-        ``chain_slides`` of the pusher travel, and the shot with the smallest miss is kept: its
+        ``chain_slides`` of the pusher travel, and (``chain_back_push``) where the push reversed
+        leaves them; the shot with the smallest miss is kept: its
         simulated trajectory, with the last stage set to the given end (the difference is the miss).
         Returns the stage variables and whether a collision-free shot was found.
         """
         B, h, n = end.shape[0], problem.h, problem.bodies
         pushed = self._with_chains(pushed)
-        K = len(self.chain_slides)
-        poses = end[:, :, :3].repeat(K, 1, 1)
-        slide = torch.tensor(self.chain_slides, dtype=end.dtype).repeat_interleave(B)
-        back = (slide * problem.displacement.norm(dim=-1).repeat(K))[:, None, None] * problem.direction.repeat(K, 1)[:, None]
-        poses[..., :2] -= back * pushed.repeat(K, 1)[..., None]
+        travel = problem.displacement.norm(dim=-1)[:, None, None]
+        starts = []
+        for fraction in self.chain_slides:
+            slid = end[:, :, :3].clone()
+            slid[..., :2] -= fraction * travel * problem.direction[:, None] * pushed[..., None]
+            starts.append(slid)
+        if self.chain_back_push and problem.body is not None:
+            resting = end.clone()
+            resting[..., 3:] = 0.0
+            start = pusher_start(self.sim, resting, problem.body, -problem.direction)
+            starts.append(drive_pusher(self.sim, resting, start, -problem.displacement, h).state[..., :3])
+        K, poses = len(starts), torch.cat(starts)
         candidate = torch.arange(B).repeat(K)
         template = end[:, :, :3].repeat(K, 1, 1)
 

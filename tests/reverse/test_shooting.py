@@ -83,12 +83,13 @@ def test_push_sensitivity_matches_finite_differences_of_the_push():
 
 def test_chain_pushes_are_recovered_from_the_initial_guess():
     # before the chain shot, 0 of these 16 pushes converged from the straight slide-back guess (it lies
-    # 1.6-2.2 from the true start); measured with it: 6 of 16, replaying onto the given state within 2e-8
+    # 1.6-2.2 from the true start); measured with it: 10 of 16 (6 without the back-push start),
+    # replaying onto the given state within 2e-8
     env, s0, s1, problem, _, _ = _chain_pushes()
     action = torch.randint(env.num_actions, (16,), generator=torch.Generator().manual_seed(4))
     out = ReverseSimulator(env).reverse(s1, action)
     converged = out["converged"]
-    assert int(converged.sum()) >= 5
+    assert int(converged.sum()) >= 8
     assert (out["gap"][converged] < 1e-6).all()
     assert env.task.admissible(out["prev_state"][converged]).all()
     assert all(STATUS[i] in ("converged", "infeasible", "iteration_cap", "saddle") for i in out["status"].tolist())
