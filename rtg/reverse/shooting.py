@@ -88,6 +88,16 @@ class HingeCoordinates:
         return torch.stack([pose[b] for b in range(len(pose))], 1)
 
 
+    def object_jacobian(self, z: torch.Tensor, template: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
+        """``(B, 3(N-1), size)`` ∂(objects' poses)/∂z at ``z``, by central differences (smooth
+        trigonometry only: exact to ~1e-9)."""
+        B, m = z.shape
+        step = eps * torch.eye(m, dtype=z.dtype)
+        rows = template.repeat_interleave(m, 0)
+        ahead, behind = (self.poses((z[:, None] + sign * step).flatten(0, 1), rows)[:, 1:] for sign in (1.0, -1.0))
+        return ((ahead - behind) / (2 * eps)).reshape(B, m, -1).transpose(1, 2)
+
+
 class Shot(NamedTuple):
     """The best shot per candidate: coordinates, end miss (∞ where no start was valid), and the
     simulated trajectory ``(B, h+1, N, 3)`` with its pusher start ``(B, 2)``."""

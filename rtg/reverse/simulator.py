@@ -327,12 +327,7 @@ class ReverseSimulator:
 
         def jacobian(z: torch.Tensor, traj: torch.Tensor, start: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
             d_end = problem.push_sensitivity(problem.pack(traj, start), candidate[rows])[:, 3:]  # (b, 3(N-1), 3(N-1))
-            eps = 1e-7  # the coordinates' own Jacobian, by central differences (no push involved)
-            shifted = z[:, None] + eps * torch.eye(z.shape[-1], dtype=z.dtype)
-            objects = [self.coordinates.poses(x.flatten(0, 1), template[rows].repeat_interleave(z.shape[-1], 0))[:, 1:]
-                       for x in (shifted, shifted - 2 * eps * torch.eye(z.shape[-1], dtype=z.dtype))]
-            d_coords = ((objects[0] - objects[1]) / (2 * eps)).reshape(z.shape[0], z.shape[-1], -1).transpose(1, 2)
-            return (d_end @ d_coords).unflatten(1, (n - 1, 3))
+            return (d_end @ self.coordinates.object_jacobian(z, template[rows])).unflatten(1, (n - 1, 3))
 
         shot = shoot(forward, self.coordinates.reduce(poses), end[:, :, :3].repeat(K, 1, 1), self.chain_iterations,
                      jacobian=jacobian)
