@@ -121,9 +121,6 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
 
     Args:
         forward: simulates the pushes of candidates ``rows`` from coordinates ``z (b, m)``.
-        jacobian: the pushes' exact Jacobian, evaluated at every new iterate; None: finite
-            differences (``fd_step``), refreshed where steps keep failing and otherwise kept current
-            by Broyden's rank-one update.
         z: ``(B, m)`` starting coordinates.
         end: ``(B, N, 3)`` poses the pushes must end at (the pusher's row is not compared).
         iterations: LM iterations at most.
@@ -133,10 +130,26 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
         length_scale: angles count as arcs of this radius in the miss.
         max_step: largest change of one coordinate per iteration.
         fd_step: finite-difference step of the Jacobian.
+        jacobian: the pushes' exact Jacobian, evaluated at every new iterate; None: finite
+            differences (``fd_step``), refreshed where steps keep failing and otherwise kept current
+            by Broyden's rank-one update.
         history: if given, the ``(B,)`` misses after every iteration are appended to it.
 
     Returns:
         :class:`Shot`; ``miss`` is the 2-norm of the end-pose error (positions, and angles × ``length_scale``).
+
+    Example:
+        >>> import torch
+        >>> from rtg.sim.scenes import hinged_chain
+        >>> coords = HingeCoordinates(hinged_chain(2))
+        >>> template = torch.zeros(1, 3, 3, dtype=torch.float64)
+        >>> def forward(z, rows):  # a made-up push: the chain slides 1 along x
+        ...     p = coords.poses(z, template[rows]) + torch.tensor([1.0, 0.0, 0.0], dtype=z.dtype)
+        ...     return p[:, None], torch.zeros(len(rows), 2, dtype=z.dtype), torch.ones(len(rows), dtype=torch.bool)
+        >>> end = coords.poses(torch.tensor([[2.0, 0.0, 0.0, 0.0]], dtype=torch.float64), template)
+        >>> shot = shoot(forward, torch.zeros(1, 4, dtype=torch.float64), end)
+        >>> [round(x, 6) + 0.0 for x in shot.z[0].tolist()], bool(shot.miss[0] < 1e-9)
+        ([1.0, 0.0, 0.0, 0.0], True)
     """
     B, m = z.shape
     z = z.clone()
@@ -155,8 +168,7 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
         r = residual(traj, rows)
         return traj, start, r, torch.where(valid, r.pow(2).sum(-1), torch.inf)
 
-    everyone = torch.arange(B)
-    trajectory, start, r, cost = evaluate(z, everyone)
+    trajectory, start, r, cost = evaluate(z, torch.arange(B))
     trajectory, start = trajectory.clone(), start.clone()  # updated in place below
     jac = torch.zeros(B, r.shape[-1], m, dtype=z.dtype)
     damping = torch.full((B,), 1e-3, dtype=z.dtype)
