@@ -39,9 +39,8 @@ from tqdm import tqdm
 
 import rtg
 from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, PRECISIONS, RETURN_BOUND_KEY, VALUE_TRANSFORMS,
-                       StartCurriculum,
-                       backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql, make_dqn, make_td3,
-                       random_transitions, rcg_stages, scripted_transitions)
+                       StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql,
+                       make_dqn, make_td3, random_transitions, rcg_stages, scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
 from rtg.search.figures import chain

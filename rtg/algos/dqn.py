@@ -22,8 +22,8 @@ from torchrl.objectives.utils import distance_loss
 from rtg.algos.networks import BFloat16Hidden, ObjectQNetwork
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS", "DQNAgent",
-           "LogValueDQNLoss", "evaluate", "make_dqn", "q_network"]
+__all__ = ["ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS",
+           "DQNAgent", "LogValueDQNLoss", "evaluate", "make_dqn", "q_network"]
 
 # rtg: the RTG dataset in the mixed replay and the reset pool; vanilla: online data only; iher: online
 # data with the implicit-HER reward; random: like rtg with random-policy transitions instead; rtg_dr:

@@ -71,8 +71,8 @@ class BFloat16Hidden(nn.Module):
     accumulate in float32); only the hidden activations are rounded to bfloat16's 8-bit mantissa.
     The values come out of a float32 layer, so they keep float32 resolution: a log-Q of −13 is
     represented to ~1e-6, where bfloat16 would round it to 0.06, a quarter of the action gap
-    log 0.8 = −0.22. On CPUs with AMX (or AVX-512 BF16) and on GPUs the products run about twice as
-    fast (``bench/train_step.py``).
+    log 0.8 = −0.22. On this project's CPU (AMX) a gradient step is about 1.4× faster
+    (``bench/train_step.py``).
 
     Args:
         net: an :class:`ObjectQNetwork`, or an ``nn.Sequential`` whose last module is its output layer
@@ -92,13 +92,11 @@ class BFloat16Hidden(nn.Module):
         self.net = net
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        with torch.autocast(observation.device.type, dtype=torch.bfloat16):
-            h = self._hidden(observation)
-        return self.net.output(h.float()) if isinstance(self.net, ObjectQNetwork) else self.net[-1](h.float())
-
-    def _hidden(self, x: torch.Tensor) -> torch.Tensor:
         if isinstance(self.net, ObjectQNetwork):
-            return self.net.hidden(x)
-        for layer in list(self.net)[:-1]:  # (slicing would rebuild a TorchRL MLP through its constructor)
-            x = layer(x)
-        return x
+            hidden, output = self.net.hidden, self.net.output
+        else:  # a Sequential: every layer but the last (slicing would rebuild a TorchRL MLP through its constructor)
+            *layers, output = self.net
+            hidden = nn.Sequential(*layers)
+        with torch.autocast(observation.device.type, dtype=torch.bfloat16):
+            h = hidden(observation)
+        return output(h.float())
