@@ -44,10 +44,9 @@ from scipy.optimize import minimize
 import rtg
 from rtg.envs import decode_discrete
 from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
-from rtg.search import sample_pushes
+from rtg.search import GAP_TOLERANCE, sample_pushes
 
 CANDIDATES = 48  # per expansion in continuous mode, as in the discrete one
-GAP_TOLERANCE = 0.02  # the beam search's default
 
 
 def expansion(task: str, goal_seeds: list[int], max_iterations: int, action_mode: str = "discrete") -> dict:

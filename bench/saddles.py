@@ -22,14 +22,14 @@ import torch
 
 import rtg
 from rtg.reverse import STATUS, ReverseSimulator
-from rtg.search import load_dataset, read_metadata
+from rtg.search import GAP_TOLERANCE, load_dataset, read_metadata
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", type=Path, default=Path("data/gathering"))
     parser.add_argument("--count", type=int, default=24)
-    parser.add_argument("--tolerance", type=float, default=0.02)
+    parser.add_argument("--tolerance", type=float, default=GAP_TOLERANCE)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     task = read_metadata(args.dataset)["task"]

@@ -19,7 +19,7 @@ import argparse
 from pathlib import Path
 
 import rtg
-from rtg.search import load_dataset
+from rtg.search import GAP_TOLERANCE, load_dataset
 from rtg.search.figures import chain, save_chain, save_gap_histogram
 from rtg.search.generate import generate_dataset, summary_table
 
@@ -32,7 +32,8 @@ def main() -> None:
     parser.add_argument("--breadth", type=int, default=4, help="B: nodes kept per pair and depth")
     parser.add_argument("--depth", type=int, default=16, help="d_max: reverse steps at most")
     parser.add_argument("--min-improvement", type=float, default=0.0, help="δr: a pair stops below this gain")
-    parser.add_argument("--gap-tolerance", type=float, default=0.02)
+    parser.add_argument("--gap-tolerance", type=float, default=GAP_TOLERANCE,
+                        help="replay gap within which a predecessor is a node")
     parser.add_argument("--patience", type=int, default=1, help="stale depths in a row before a pair stops (1: Algorithm 1)")
     parser.add_argument("--pairs", type=int, default=8, help="pairs searched together in one round")
     parser.add_argument("--seed", type=int, default=0)

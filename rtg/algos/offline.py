@@ -18,12 +18,12 @@ from torchrl.objectives import DiscreteCQLLoss, HardUpdate, ValueEstimators
 
 from rtg.algos.dqn import DQNAgent, q_network
 from rtg.envs.push_env import PushEnv
-from rtg.search.beam import genuine
+from rtg.search.beam import GAP_TOLERANCE, genuine
 
 __all__ = ["BCAgent", "demonstrations", "make_bc", "make_cql"]
 
 
-def demonstrations(data: TensorDict, gap_tolerance: float = 0.02) -> TensorDict:
+def demonstrations(data: TensorDict, gap_tolerance: float = GAP_TOLERANCE) -> TensorDict:
     """The rows of an RTG dataset that lie on a chain into the goal (:func:`rtg.search.genuine`).
 
     Raises:

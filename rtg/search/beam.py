@@ -33,7 +33,11 @@ from tensordict import TensorDict
 from rtg.envs.push_env import PushEnv
 from rtg.reverse import ReverseSimulator
 
-__all__ = ["SearchStats", "beam_search", "genuine", "rank", "sample_pushes", "transitions"]
+__all__ = ["GAP_TOLERANCE", "SearchStats", "beam_search", "genuine", "rank", "sample_pushes", "transitions"]
+
+# a predecessor whose replay lands within this mean object-centre distance of its successor is a
+# genuine one (its chain to the goal holds): 1 % of the push stride
+GAP_TOLERANCE = 0.02
 
 
 def rank(state: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -65,7 +69,7 @@ def transitions(env: PushEnv, state: torch.Tensor, action: torch.Tensor, next_st
     }, batch_size=[state.shape[0]])
 
 
-def genuine(data: TensorDict, gap_tolerance: float = 0.02) -> torch.Tensor:
+def genuine(data: TensorDict, gap_tolerance: float = GAP_TOLERANCE) -> torch.Tensor:
     """``(M,)`` bool: which rows of a search's output are genuine predecessors of their successor node,
     the rows the beam could expand (its ``genuine`` column; for datasets written before that column,
     converged with a replay gap within ``gap_tolerance``).
@@ -153,7 +157,7 @@ def beam_search(
     depth: int = 16,
     min_improvement: float = 0.0,
     patience: int = 1,
-    gap_tolerance: float = 0.02,
+    gap_tolerance: float = GAP_TOLERANCE,
     reverse: ReverseSimulator | None = None,
     max_candidates: int = 384,
     return_stats: bool = False,

@@ -9,12 +9,12 @@ from tensordict import TensorDict
 
 from rtg.envs.render import render_state
 from rtg.envs.tasks import Task
-from rtg.search.beam import genuine
+from rtg.search.beam import GAP_TOLERANCE, genuine
 
 __all__ = ["chain", "save_chain", "save_gap_histogram"]
 
 
-def chain(data: TensorDict, gap_tolerance: float = 0.02) -> torch.Tensor:
+def chain(data: TensorDict, gap_tolerance: float = GAP_TOLERANCE) -> torch.Tensor:
     """States ``(d + 1, N, 6)`` of the deepest chain in ``data``, in forward order, ending in the goal.
 
     Starts from the best-ranked genuine predecessor (:func:`rtg.search.genuine`) at the

@@ -20,7 +20,7 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.search.beam import beam_search, genuine
+from rtg.search.beam import GAP_TOLERANCE, beam_search, genuine
 from rtg.search.dataset import finished_shards, load_dataset, read_metadata, write_metadata, write_shard
 
 __all__ = ["branching", "generate_dataset", "summary_table"]
@@ -29,7 +29,7 @@ OLDER_DEFAULTS = {"action_mode": "discrete", "require_converged": True}  # of da
 
 
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 4,
-                     depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = 0.02, pairs: int = 8,
+                     depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = GAP_TOLERANCE, pairs: int = 8,
                      seed: int = 0, progress: bool = True, patience: int = 1, action_mode: str = "discrete",
                      candidates: int = 48, require_converged: bool = True, workers: int = 1) -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
@@ -190,7 +190,7 @@ def _run_in_processes(job: tuple, todo, workers: int, short, record, bar) -> Non
                 os.environ[k] = v
 
 
-def _summarise(meta: dict, data=None, gap_tolerance: float = 0.02) -> dict:
+def _summarise(meta: dict, data=None, gap_tolerance: float = GAP_TOLERANCE) -> dict:
     """Counts and statistics over all finished rounds (and over the stored transitions when given)."""
     rounds = meta["rounds"]
     closed = [c for r in rounds for c in r["closed_fraction"]]
@@ -215,7 +215,7 @@ def _summarise(meta: dict, data=None, gap_tolerance: float = 0.02) -> dict:
     return out
 
 
-def branching(data, gap_tolerance: float = 0.02) -> dict:
+def branching(data, gap_tolerance: float = GAP_TOLERANCE) -> dict:
     """What the search found below each expanded node (goals excluded), averaged over the nodes.
 
     ``stored``: transitions kept per node (of its candidates, those with a collision-free

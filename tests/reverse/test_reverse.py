@@ -8,8 +8,10 @@ import rtg
 from rtg.envs import decode_discrete
 from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
 from rtg.reverse.sqp import StagedProblem, solve_sqp
-from rtg.sim import drive_pusher, pusher_start
+from rtg.sim import pusher_start
 from rtg.sim.push import tracking_control
+from rtg.search import GAP_TOLERANCE
+from tests.reverse.pushes import chain_pushes
 
 f64 = torch.float64
 
@@ -189,7 +191,7 @@ def test_a_saddle_of_the_step_potential_is_not_a_converged_predecessor():
     saddle = out["status"] == STATUS.index("saddle")
     assert saddle.nonzero().squeeze(-1).tolist() == [36, 47]
     assert (out["constraint_violation"][saddle] <= 1e-9).all() and not out["converged"][saddle].any()
-    assert (out["gap"][saddle] > 0.02).all()  # the physical consequence, measured by replay
+    assert (out["gap"][saddle] > GAP_TOLERANCE).all()  # the physical consequence, measured by replay
     assert out["converged"].any() and (out["gap"][out["converged"]] < 1e-6).all()
 
 
@@ -206,23 +208,8 @@ def test_a_nearly_feasible_start_converges_at_once():
     assert STATUS[int(result.status[0])] == "converged" and int(result.iterations[0]) <= 3
 
 
-def _chain_pushes(count=16, seed=3):
-    """ArtManip pushes from p(s0): the env, start states, their pushes and the pushes' sub-step trajectories."""
-    env = rtg.make_env("artmanip", num_envs=count, seed=0)
-    s0 = env.task.sample_initial_states(count, torch.Generator().manual_seed(seed))
-    action = torch.randint(env.num_actions, (count,), generator=torch.Generator().manual_seed(seed + 1))
-    body, angle = decode_discrete(action, env.task.num_objects)
-    displacement = env.push_stride * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
-    start = pusher_start(env.sim, s0, body, displacement / env.push_stride)
-    pushed = drive_pusher(env.sim, s0, start, displacement, env.dynamics.substeps)
-    s1 = torch.zeros_like(s0)
-    s1[..., :3] = pushed.trajectory[:, -1]
-    problem = PushTrajectory(env.sim, s1, displacement, env.dynamics.substeps, body=body)
-    return env, s0, s1, problem, problem.pack(pushed.trajectory, start), pushed.converged
-
-
 def test_chain_predecessors_close_their_hinges_and_rows_match_finite_differences():
-    env, s0, s1, problem, v, _ = _chain_pushes(count=3)
+    env, s0, s1, problem, v, _ = chain_pushes(count=3)
     joints = env.sim.scene.joint_bodies.shape[0]
     assert problem.rows[0].sum() == 5 + 2 * joints and problem.precondition
     assert (~problem.pinned[-1]).sum() == 5 + 2 * joints  # the pusher, q, and the hinges' stretch
@@ -243,7 +230,7 @@ def test_chain_predecessors_close_their_hinges_and_rows_match_finite_differences
 def test_chain_pushes_are_recovered_from_a_perturbed_trajectory_with_closed_hinges():
     # measured: 15 of 16 converge (3 of 16 with force rows and the Eq. 6 term, which stall at the stiff
     # hinges' floor); the converged predecessors are the pushes' true start states
-    env, s0, s1, problem, v, forward_converged = _chain_pushes()
+    env, s0, s1, problem, v, forward_converged = chain_pushes()
     rs = ReverseSimulator(env)
     assert rs.objective_weight == 0.0
     staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, rs.objective_gradient(problem),

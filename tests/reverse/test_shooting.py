@@ -10,7 +10,7 @@ from rtg.sim import drive_pusher, pusher_start
 from rtg.sim.geometry import rectangle
 from rtg.sim.scene import Hinge, Scene
 from rtg.sim.scenes import hinge_separation, hinged_chain, pusher_polygon
-from tests.reverse.test_reverse import _chain_pushes
+from tests.reverse.pushes import chain_pushes
 
 f64 = torch.float64
 
@@ -64,7 +64,7 @@ def test_shoot_solves_a_smooth_nonlinear_map_to_its_root(exact):
 
 
 def test_push_sensitivity_matches_finite_differences_of_the_push():
-    env, s0, _, problem, v, converged = _chain_pushes(count=3)
+    env, s0, _, problem, v, converged = chain_pushes(count=3)
     assert converged.all()
     exact = problem.push_sensitivity(v, torch.arange(3))  # (3, 3N, 3(N-1))
     eps, columns = 1e-4, []
@@ -85,7 +85,7 @@ def test_chain_pushes_are_recovered_from_the_initial_guess():
     # before the chain shot, 0 of these 16 pushes converged from the straight slide-back guess (it lies
     # 1.6-2.2 from the true start); measured with it: 11 of 16 (6 without the back-push start),
     # replaying onto the given state within 1.2e-6
-    env, s0, s1, problem, _, _ = _chain_pushes()
+    env, s0, s1, problem, _, _ = chain_pushes()
     action = torch.randint(env.num_actions, (16,), generator=torch.Generator().manual_seed(4))
     out = ReverseSimulator(env).reverse(s1, action)
     converged = out["converged"]

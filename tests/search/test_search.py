@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 
 import rtg
-from rtg.search import (beam_search, branching, generate_dataset, load_dataset, pushes_to_goal, rank,
+from rtg.search import (GAP_TOLERANCE, beam_search, branching, generate_dataset, load_dataset, pushes_to_goal, rank,
                         return_lower_bound, sample_pushes)
 
 SMALL = dict(breadth=2, depth=2)
@@ -56,7 +56,7 @@ def test_a_continuous_search_stores_sampled_pushes_that_env_step_replays_exactly
     nxt = stepper.step(td)["next"]
     assert torch.equal(nxt["state"], data["next", "state"])
     assert torch.equal(nxt["reward"], data["next", "reward"]) and data["next", "reward"].any()
-    good = (data["parent"] >= 0) & data["converged"] & (data["gap"] <= 0.02)
+    good = (data["parent"] >= 0) & data["converged"] & (data["gap"] <= GAP_TOLERANCE)
     assert good.any()  # the chain holds below depth 1 too
     again = beam_search(env, goals, targets, breadth=2, depth=1, candidates=24,
                         generator=torch.Generator().manual_seed(1))
@@ -90,8 +90,8 @@ def test_kept_ranks_never_get_worse_and_chains_hold(search):
             kept = data["parent"][(data["depth"] == d) & (data["pair"] == p)].unique()
             centres = data["state"][kept][:, 1:, :2]
             apart = (centres[:, None] - centres[None]).norm(dim=-1).mean(-1)
-            assert (apart + torch.eye(len(kept)) > 0.02).all()
-    good = linked & data["converged"] & (data["gap"] <= 0.02)
+            assert (apart + torch.eye(len(kept)) > GAP_TOLERANCE).all()
+    good = linked & data["converged"] & (data["gap"] <= GAP_TOLERANCE)
     successor = data["state"][data["parent"][good]]
     gap = (data["next", "state"][good][:, 1:, :2] - successor[:, 1:, :2]).norm(dim=-1).mean(-1)
     assert torch.allclose(gap, data["gap"][good].to(gap))
@@ -120,7 +120,7 @@ def test_pushes_to_goal_is_what_replaying_the_chain_through_env_step_gives(searc
 
 def test_branching_counts_each_expanded_nodes_children_as_a_loop_over_nodes_does(search):
     *_, data, _ = search
-    genuine = data["converged"] & (data["gap"] <= 0.02)
+    genuine = data["converged"] & (data["gap"] <= GAP_TOLERANCE)
     per_node = []
     for node in data["parent"][data["parent"] >= 0].unique().tolist():
         kids = data["parent"] == node
@@ -138,10 +138,10 @@ def test_branching_counts_each_expanded_nodes_children_as_a_loop_over_nodes_does
 def test_without_require_converged_the_replay_alone_decides(search):
     env, goals, targets, data, _ = search
     first = data[data["depth"] == 1]
-    assert torch.equal(first["genuine"], first["converged"] & (first["gap"] <= 0.02))
+    assert torch.equal(first["genuine"], first["converged"] & (first["gap"] <= GAP_TOLERANCE))
     loose = beam_search(env, goals, targets, breadth=SMALL["breadth"], depth=1, require_converged=False)
     assert torch.equal(loose["state"], first["state"])  # the same candidates; only the rule differs
-    assert torch.equal(loose["genuine"], loose["gap"] <= 0.02)
+    assert torch.equal(loose["genuine"], loose["gap"] <= GAP_TOLERANCE)
     assert (loose["genuine"] & ~loose["converged"]).any()  # stalled solves whose replay lands anyway
 
 
