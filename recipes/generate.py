@@ -16,10 +16,11 @@ searches two rounds at once, one single-threaded process each (what a 2-core mac
 from __future__ import annotations
 
 import argparse
+import inspect
 from pathlib import Path
 
 import rtg
-from rtg.search import GAP_TOLERANCE, load_dataset
+from rtg.search import load_dataset
 from rtg.search.figures import chain, save_chain, save_gap_histogram
 from rtg.search.generate import generate_dataset, summary_table
 
@@ -29,20 +30,23 @@ def main() -> None:
     parser.add_argument("--task", choices=rtg.TASKS, default="gathering")
     parser.add_argument("--transitions", type=int, default=49144, help="stop once the dataset holds this many")
     parser.add_argument("--out", type=Path, default=Path("data/gathering"))
-    parser.add_argument("--breadth", type=int, default=4, help="B: nodes kept per pair and depth")
-    parser.add_argument("--depth", type=int, default=16, help="d_max: reverse steps at most")
-    parser.add_argument("--min-improvement", type=float, default=0.0, help="δr: a pair stops below this gain")
-    parser.add_argument("--gap-tolerance", type=float, default=GAP_TOLERANCE,
+    default = {k: v.default for k, v in inspect.signature(generate_dataset).parameters.items()}
+    parser.add_argument("--breadth", type=int, default=default["breadth"], help="B: nodes kept per pair and depth")
+    parser.add_argument("--depth", type=int, default=default["depth"], help="d_max: reverse steps at most")
+    parser.add_argument("--min-improvement", type=float, default=default["min_improvement"],
+                        help="δr: a pair stops below this gain")
+    parser.add_argument("--gap-tolerance", type=float, default=default["gap_tolerance"],
                         help="replay gap within which a predecessor is a node")
-    parser.add_argument("--patience", type=int, default=1, help="stale depths in a row before a pair stops (1: Algorithm 1)")
-    parser.add_argument("--pairs", type=int, default=8, help="pairs searched together in one round")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=1,
+    parser.add_argument("--patience", type=int, default=default["patience"],
+                        help="stale depths in a row before a pair stops (1: Algorithm 1)")
+    parser.add_argument("--pairs", type=int, default=default["pairs"], help="pairs searched together in one round")
+    parser.add_argument("--seed", type=int, default=default["seed"])
+    parser.add_argument("--workers", type=int, default=default["workers"],
                         help="rounds searched at once, one single-threaded process each (2 on this 2-core machine)")
-    parser.add_argument("--action-mode", choices=rtg.envs.ACTION_MODES, default="discrete")
-    parser.add_argument("--candidates", type=int, default=48, help="continuous: sampled pushes per node")
-    parser.add_argument("--require-converged", action=argparse.BooleanOptionalAction, default=True,
-                        help="expand only converged candidates (--no-require-converged: the replay gap alone decides)")
+    parser.add_argument("--action-mode", choices=rtg.envs.ACTION_MODES, default=default["action_mode"])
+    parser.add_argument("--candidates", type=int, default=default["candidates"], help="continuous: sampled pushes per node")
+    parser.add_argument("--require-converged", action=argparse.BooleanOptionalAction, default=default["require_converged"],
+                        help="expand only candidates the SQP certified (default: the replay gap alone decides)")
     args = parser.parse_args()
     try:
         meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,

@@ -28,10 +28,10 @@ __all__ = ["branching", "generate_dataset", "summary_table"]
 OLDER_DEFAULTS = {"action_mode": "discrete", "require_converged": True}  # of datasets written before these settings
 
 
-def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 4,
+def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 8,
                      depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = GAP_TOLERANCE, pairs: int = 8,
                      seed: int = 0, progress: bool = True, patience: int = 1, action_mode: str = "discrete",
-                     candidates: int = 48, require_converged: bool = True, workers: int = 1) -> dict:
+                     candidates: int = 48, require_converged: bool = False, workers: int = 1) -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
 
     Args:
@@ -40,6 +40,14 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         transitions: stop once the dataset holds at least this many (>= 1).
         breadth, depth, min_improvement, gap_tolerance, patience, require_converged:
             :func:`rtg.search.beam_search` settings (the beam ablation of the paper's Figure 9 varies breadth and depth).
+            Two defaults differ from ``beam_search``'s (Algorithm 1 with certified predecessors):
+            breadth 8, and ``require_converged=False``, so that a candidate whose replay lands
+            within ``gap_tolerance`` is a node even where the SQP stalled short of its tolerance.
+            Measured on 16 Gathering pairs (two rounds): the median beam closes 61 % of
+            ``r(s_T)`` with both, 41 % with breadth 8 alone, 21 % with neither (40 pairs). Such
+            nodes' chains hold in the object centres (the gap) but not exactly in angle: on a
+            small search their replays missed their node's angles by a median 0.055 rad (q90
+            0.15), the converged ones' by 1e-9.
         pairs: pairs searched together in one round (>= 1).
         seed: base seed of the rounds.
         progress: show a progress bar (transitions, rate, ETA).
