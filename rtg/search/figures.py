@@ -23,7 +23,8 @@ def chain(data: TensorDict, gap_tolerance: float = GAP_TOLERANCE) -> torch.Tenso
     """
     good = genuine(data, gap_tolerance)
     if not good.any():
-        raise ValueError("data holds no genuine predecessor (converged, replay within the gap tolerance)")
+        raise ValueError("data holds no genuine predecessor (rtg.search.genuine: a replay within the gap "
+                         "tolerance, and converged where the search required it)")
     depth = torch.where(good, data["depth"], 0)
     deepest = (depth == depth.max()).nonzero().squeeze(-1)
     row = int(deepest[data["rank"][deepest].argmin()])
