@@ -45,9 +45,10 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
             within ``gap_tolerance`` is a node even where the SQP stalled short of its tolerance.
             Measured on 16 Gathering pairs (two rounds): the median beam closes 61 % of
             ``r(s_T)`` with both, 41 % with breadth 8 alone, 21 % with neither (40 pairs). Such
-            nodes' chains hold in the object centres (the gap) but not exactly in angle: on a
-            small search their replays missed their node's angles by a median 0.055 rad (q90
-            0.15), the converged ones' by 1e-9.
+            nodes' chains hold in the object centres (the gap) but not exactly in angle: in the
+            Gathering dataset of those 16 pairs, 24 % of the genuine rows did not converge, and
+            their replays missed their node's largest object angle by a median 0.095 rad (q90
+            0.44) and its centres by 0.009; the converged rows' by 1e-9 and 1e-10.
         pairs: pairs searched together in one round (>= 1).
         seed: base seed of the rounds.
         progress: show a progress bar (transitions, rate, ETA).
