@@ -6,6 +6,6 @@ from rtg.search.generate import branching, generate_dataset
 from rtg.search.returns import pushes_to_goal, return_lower_bound
 
 __all__ = [
-    "FORMAT_VERSION", "GAP_TOLERANCE", "SearchStats", "beam_search", "branching", "generate_dataset", "genuine", "load_dataset",
-    "pushes_to_goal", "rank", "read_metadata", "return_lower_bound", "sample_pushes", "transitions",
+    "FORMAT_VERSION", "GAP_TOLERANCE", "SearchStats", "beam_search", "branching", "generate_dataset", "genuine",
+    "load_dataset", "pushes_to_goal", "rank", "read_metadata", "return_lower_bound", "sample_pushes", "transitions",
 ]
