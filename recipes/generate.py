@@ -44,9 +44,10 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=default["workers"],
                         help="rounds searched at once, one single-threaded process each (2 on this 2-core machine)")
     parser.add_argument("--action-mode", choices=rtg.envs.ACTION_MODES, default=default["action_mode"])
-    parser.add_argument("--candidates", type=int, default=default["candidates"], help="continuous: sampled pushes per node")
-    parser.add_argument("--require-converged", action=argparse.BooleanOptionalAction, default=default["require_converged"],
-                        help="expand only candidates the SQP certified (default: the replay gap alone decides)")
+    parser.add_argument("--candidates", type=int, default=default["candidates"],
+                        help="continuous: sampled pushes per node")
+    parser.add_argument("--require-converged", action=argparse.BooleanOptionalAction,
+                        default=default["require_converged"], help="expand only candidates the SQP certified (default: the replay gap alone decides)")
     args = parser.parse_args()
     try:
         meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,
