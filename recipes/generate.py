@@ -47,7 +47,8 @@ def main() -> None:
     parser.add_argument("--candidates", type=int, default=default["candidates"],
                         help="continuous: sampled pushes per node")
     parser.add_argument("--require-converged", action=argparse.BooleanOptionalAction,
-                        default=default["require_converged"], help="expand only candidates the SQP certified (default: the replay gap alone decides)")
+                        default=default["require_converged"],
+                        help="expand only candidates the SQP certified (default: the replay gap alone decides)")
     args = parser.parse_args()
     try:
         meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,
