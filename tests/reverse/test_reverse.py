@@ -8,9 +8,9 @@ import rtg
 from rtg.envs import decode_discrete
 from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
 from rtg.reverse.sqp import StagedProblem, solve_sqp
+from rtg.search import GAP_TOLERANCE
 from rtg.sim import pusher_start
 from rtg.sim.push import tracking_control
-from rtg.search import GAP_TOLERANCE
 from tests.reverse.pushes import chain_pushes
 
 f64 = torch.float64

@@ -178,6 +178,8 @@ def test_resuming_gives_the_uninterrupted_dataset_and_wrong_task_is_refused(tmp_
     resumed = generate_dataset(tmp_path / "part", transitions=100, **opts)
     a, b = load_dataset(tmp_path / "whole"), load_dataset(tmp_path / "part", task="gathering")
     assert (a == b).all() and resumed["transitions"] == whole["transitions"] == a.batch_size[0]
+    assert whole["config"]["require_converged"] is False  # the recipe's default: the replay alone decides
+    assert torch.equal(a["genuine"], a["gap"] <= GAP_TOLERANCE)
     with pytest.raises(ValueError, match="sorting"):
         load_dataset(tmp_path / "whole", task="sorting")
     with pytest.raises(ValueError, match="discrete actions, not continuous"):
