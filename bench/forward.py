@@ -7,6 +7,11 @@ Box2D: the same start states and the same pusher start points (our α rule), a k
 driven at constant speed for 1 s at 60 Hz, friction joints for table friction; timed per push
 with world construction excluded.
 
+Hinges: ArtManip's scene (a chain of six hinged links), ``--hinge-batch`` start states from p(s0) and random
+actions, compiled pushes with and without the hinges' second-order correction
+(``NewtonOptions.hinge_correction``): ms per action, Newton iterations per sub-step, and how many
+pushes end within 1e-6 of each other (the rest took the other branch at a buckling point).
+
 Usage:
     python bench/forward.py [--batches 1 16 64 256] [--substeps 10] [--repeats 3]
 
@@ -25,7 +30,8 @@ from pathlib import Path
 
 import torch
 
-from rtg.sim import Simulator, mixed_scene, push, pusher_start, random_placements
+import rtg
+from rtg.sim import NewtonOptions, Simulator, mixed_scene, push, pusher_start, random_placements
 
 
 def random_actions(n: int, n_objects: int, gen: torch.Generator):
@@ -63,11 +69,27 @@ def time_box2d(sim: Simulator, state: torch.Tensor, body: torch.Tensor, angle: t
     return {"wall_s": wall, "ms_per_env_action": 1e3 * wall / state.shape[0]}
 
 
+def hinges(batch: int, substeps: int, repeats: int, seed: int) -> dict:
+    """ArtManip pushes from p(s0), compiled, with and without the hinge correction."""
+    env = rtg.make_env("artmanip", num_envs=batch, seed=seed)
+    state = env.reset()["state"].double()
+    body, angle = random_actions(batch, env.sim.num_bodies - 1, torch.Generator().manual_seed(seed))
+    rows, ends = {}, {}
+    for correction in (True, False):
+        sim = Simulator(env.sim.scene, newton=NewtonOptions(hinge_correction=correction))
+        rows[correction] = time_ours(sim, state, body, angle, substeps, repeats, "compiled")
+        ends[correction] = push(sim, state, body, angle, substeps=substeps).state
+    same = (ends[True] - ends[False])[..., :3].abs().amax((1, 2)) < 1e-6
+    return {"scene": "artmanip", "batch": batch, "corrected": rows[True], "plain": rows[False],
+            "speedup": rows[False]["wall_s"] / rows[True]["wall_s"], "same_end_fraction": same.double().mean().item()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64, 256])
     parser.add_argument("--substeps", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--hinge-batch", type=int, default=64, help="ArtManip pushes for the hinge-correction rows")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "forward.json")
@@ -94,12 +116,18 @@ def main() -> None:
         t_ratio = f"{r['ratio_torch_over_box2d']:12.1f}" if b2 else f"{'n/a':>12}"
         print(f"{batch:>6} {fast['ms_per_env_action']:12.3f} {ref['ms_per_env_action']:9.2f} "
               f"{fast['newton_iterations_per_substep']:14.2f} {fast['converged_fraction']:10.3f} {b2_ms} {c_ratio} {t_ratio}")
+    hinged = hinges(args.hinge_batch, args.substeps, args.repeats, args.seed)
+    print(f"\nArtManip (hinged chain), batch {hinged['batch']}, compiled: with the hinge correction "
+          f"{hinged['corrected']['ms_per_env_action']:.3f} ms, {hinged['corrected']['newton_iterations_per_substep']:.2f} "
+          f"it/sub | without {hinged['plain']['ms_per_env_action']:.3f} ms, "
+          f"{hinged['plain']['newton_iterations_per_substep']:.2f} it/sub | {hinged['speedup']:.2f}x, "
+          f"{100 * hinged['same_end_fraction']:.0f} % same ends")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"command": "python bench/forward.py " + " ".join(
                 f"--{k} {' '.join(map(str, v)) if isinstance(v, list) else v}" for k, v in vars(args).items() if k != "out"),
             "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
             "substeps": args.substeps, "stride": 2.0, "scene": "mixed_scene (pusher + 6 objects)"}
-    args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
+    args.out.write_text(json.dumps({"meta": meta, "rows": rows, "hinges": hinged}, indent=2))
     print(f"wrote {args.out}")
 
 

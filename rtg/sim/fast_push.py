@@ -5,8 +5,9 @@ differentiable one; this module runs the *same* algorithm one batch element at a
 machine code, in parallel over the batch: the same Ψ terms (damping, bounded pusher force, clamped
 IPC barrier on exact vertex-to-polygon distances, lagged mollified friction, hinges), the same
 constant-velocity predictor made feasible by halving, the same exact-Hessian Newton step with its
-abs-eigenvalue fallback, trust region, Armijo backtracking with the vertex-inside and
-separating-axis feasibility tests, and the same convergence test. Results agree with the torch
+abs-eigenvalue fallback, trust region, the hinges' second-order correction of each trial step,
+Armijo backtracking with the vertex-inside and separating-axis feasibility tests, and the same
+convergence test. Results agree with the torch
 path to round-off (``tests/sim/test_fast_push.py``). Used by :func:`rtg.sim.push` for
 quasi-static simulators on the CPU with the ``"ipc"`` barrier and ``hessian="exact"``.
 """
@@ -330,6 +331,44 @@ def _overlap(p, model):
 
 
 @nb.njit(**_JIT)
+def _cholesky(a):
+    """The lower Cholesky factor of ``a`` and whether ``a`` was positive definite."""
+    n = a.shape[0]
+    low = np.zeros((n, n))
+    for r in range(n):
+        for c in range(r + 1):
+            acc = a[r, c]
+            for k in range(c):
+                acc -= low[r, k] * low[c, k]
+            if r == c:
+                if not acc > 0:
+                    return low, False
+                low[r, r] = math.sqrt(acc)
+            else:
+                low[r, c] = acc / low[c, c]
+    return low, True
+
+
+@nb.njit(**_JIT)
+def _cholesky_solve(low, b):
+    """``x`` with ``L Lᵀ x = b``."""
+    n = b.shape[0]
+    y = np.empty(n)
+    for r in range(n):
+        acc = b[r]
+        for k in range(r):
+            acc -= low[r, k] * y[k]
+        y[r] = acc / low[r, r]
+    x = np.empty(n)
+    for r in range(n - 1, -1, -1):
+        acc = y[r]
+        for k in range(r + 1, n):
+            acc -= low[k, r] * x[k]
+        x[r] = acc / low[r, r]
+    return x
+
+
+@nb.njit(**_JIT)
 def _direction(hess, grad):
     """The torch path's Newton direction: regularised Cholesky, abs-eigenvalue fallback."""
     n = grad.shape[0]
@@ -340,40 +379,86 @@ def _direction(hess, grad):
     a = hess.copy()
     for k in range(n):
         a[k, k] += 1e-14 * scale
-    low = np.zeros((n, n))
-    ok = True
-    for r in range(n):
-        for c in range(r + 1):
-            acc = a[r, c]
-            for k in range(c):
-                acc -= low[r, k] * low[c, k]
-            if r == c:
-                if not acc > 0:
-                    ok = False
-                    break
-                low[r, r] = math.sqrt(acc)
-            else:
-                low[r, c] = acc / low[c, c]
-        if not ok:
-            break
+    low, ok = _cholesky(a)
     if ok:
-        y = np.empty(n)
-        for r in range(n):
-            acc = -grad[r]
-            for k in range(r):
-                acc -= low[r, k] * y[k]
-            y[r] = acc / low[r, r]
-        x = np.empty(n)
-        for r in range(n - 1, -1, -1):
-            acc = y[r]
-            for k in range(r + 1, n):
-                acc -= low[k, r] * x[k]
-            x[r] = acc / low[r, r]
+        x = _cholesky_solve(low, -grad)
         if np.all(np.isfinite(x)):
             return x
     evals, evecs = np.linalg.eigh(hess)
     evals = np.maximum(np.abs(evals), 1e-8 * scale)
     return evecs @ ((evecs.T @ -grad) / evals)
+
+
+@nb.njit(**_JIT)
+def _hinge_stencils(p, model, r, jr):
+    """The hinges' anchor offsets ``r (2H,)`` at poses p and their Jacobians ``jr (H, 2, 6)`` with
+    respect to the pose dofs of the two hinged bodies (stencil order)."""
+    joints, anchors = model[7], model[8]
+    for h in range(joints.shape[0]):
+        i, j = joints[h, 0], joints[h, 1]
+        ax, ay, bx, by = anchors[h, 0, 0], anchors[h, 0, 1], anchors[h, 1, 0], anchors[h, 1, 1]
+        ci, si = math.cos(p[i, 2]), math.sin(p[i, 2])
+        cj, sj = math.cos(p[j, 2]), math.sin(p[j, 2])
+        rax, ray = ci * ax - si * ay, si * ax + ci * ay
+        rbx, rby = cj * bx - sj * by, sj * bx + cj * by
+        r[2 * h], r[2 * h + 1] = rax + p[i, 0] - rbx - p[j, 0], ray + p[i, 1] - rby - p[j, 1]
+        jr[h, :, :] = 0.0
+        jr[h, 0, 0], jr[h, 1, 1], jr[h, 0, 3], jr[h, 1, 4] = 1.0, 1.0, -1.0, -1.0
+        jr[h, 0, 2], jr[h, 1, 2], jr[h, 0, 5], jr[h, 1, 5] = -ray, rax, rby, -rbx
+
+
+@nb.njit(**_JIT)
+def _hinge_along(jr, model, dx, along):
+    """``along (2H,)``: the hinges' Jacobian applied to the step ``dx (N, 3)``."""
+    joints = model[7]
+    for h in range(joints.shape[0]):
+        for row in range(2):
+            acc = 0.0
+            for side in range(2):
+                b = joints[h, side]
+                for c in range(3):
+                    acc += jr[h, row, 3 * side + c] * dx[b, c]
+            along[2 * h + row] = acc
+
+
+@nb.njit(**_JIT)
+def _hinge_correction(cand, target, model, reach, r, jr, gram):
+    """The trial poses ``cand`` with the hinges' second-order correction (the torch path's
+    :meth:`rtg.sim.problem.StepProblem.trial_point`): the smallest move, in the metric of the
+    bodies' masses and moments, that brings the anchor offsets from ``r(cand)`` to their
+    linearisation ``target`` along the Newton step; skipped where some vertex would move more than
+    ``reach``. ``r``, ``jr`` and ``gram`` are work arrays."""
+    joints, mass, moment, radius = model[7], model[2], model[3], model[4]
+    n, H = cand.shape[0], joints.shape[0]
+    _hinge_stencils(cand, model, r, jr)
+    gram[:, :] = 0.0  # J W⁻¹ Jᵀ, from the bodies two hinges share
+    for h in range(H):
+        for g in range(H):
+            for sh in range(2):
+                for sg in range(2):
+                    b = joints[h, sh]
+                    if b != joints[g, sg]:
+                        continue
+                    for c in range(3):
+                        w = 1.0 / (moment[b] if c == 2 else mass[b])
+                        for u in range(2):
+                            for v in range(2):
+                                gram[2 * h + u, 2 * g + v] += jr[h, u, 3 * sh + c] * w * jr[g, v, 3 * sg + c]
+    low, ok = _cholesky(gram)
+    if not ok:
+        return cand
+    y = _cholesky_solve(low, r - target)
+    delta = np.zeros((n, 3))
+    for h in range(H):
+        for side in range(2):
+            b = joints[h, side]
+            for c in range(3):
+                w = 1.0 / (moment[b] if c == 2 else mass[b])
+                delta[b, c] -= w * (jr[h, 0, 3 * side + c] * y[2 * h] + jr[h, 1, 3 * side + c] * y[2 * h + 1])
+    for k in range(n):
+        if math.hypot(delta[k, 0], delta[k, 1]) + radius[k] * abs(delta[k, 2]) > reach:
+            return cand
+    return cand + delta
 
 
 @nb.njit(**_JIT)
@@ -384,6 +469,10 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
     n = p0.shape[0]
     grad = np.zeros(3 * n)
     hess = np.zeros((3 * n, 3 * n))
+    hinges = model[7].shape[0] > 0 and options[5] > 0
+    r0, r = np.empty(2 * model[7].shape[0]), np.empty(2 * model[7].shape[0])
+    jr0, jr = np.empty((model[7].shape[0], 2, 6)), np.empty((model[7].shape[0], 2, 6))
+    along, gram = np.zeros(r0.shape[0]), np.empty((r0.shape[0], r0.shape[0]))
     # predictor 2 p0 - pm, halved until feasible
     p = p0.copy()
     t = 1.0
@@ -416,9 +505,14 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
             slope += grad[k] * flat[k]
         noise = 64 * eps * abs(value)
         iterations += 1
+        if hinges:
+            _hinge_stencils(p, model, r0, jr0)
+            _hinge_along(jr0, model, dx, along)
         accepted = False
         for _ in range(max_ls + 1):
             cand = p + alpha * dx
+            if hinges:
+                cand = _hinge_correction(cand, r0 + alpha * along, model, alpha * disp, r, jr, gram)
             trial = _energy(cand, p0, force, model, fric, nfric, grad, hess, 0)
             if np.isfinite(trial) and trial <= value + 1e-4 * alpha * slope + noise and not _overlap(cand, model):
                 accepted = True
@@ -534,7 +628,8 @@ def drive_pusher_compiled(sim, state: np.ndarray, start: np.ndarray, disp: np.nd
     st, opt = sim.tensors, sim.newton
     tol = opt.tolerance  # the compiled path runs in float64 only
     max_travel = min(opt.max_step, 0.5 * float(st.inradius.min()))
-    options = np.array([opt.max_iterations, tol, max_travel, opt.max_rotation, opt.max_line_search], dtype=np.float64)
+    options = np.array([opt.max_iterations, tol, max_travel, opt.max_rotation, opt.max_line_search,
+                        float(opt.hinge_correction)], dtype=np.float64)
     out = np.empty_like(state)
     poses = np.empty((state.shape[0], int(substeps) + 1, state.shape[1], 3))
     iterations = np.zeros(state.shape[0], dtype=np.int64)

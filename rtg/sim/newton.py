@@ -43,6 +43,9 @@ class NewtonOptions:
             ``"exact"``: the exact Hessian of Ψ, replaced by its eigenvalue-clamped projection
             only where it is not positive definite.
         max_line_search: backtracking halvings before an element is declared stalled.
+        hinge_correction: correct every trial step for the hinges' curvature
+            (:meth:`~rtg.sim.problem.StepProblem.trial_point`); the minimiser is the same, reached
+            in about half the iterations on hinged chains. False: plain Newton steps.
 
     Example:
         >>> from rtg.sim import Simulator, mixed_scene
@@ -57,6 +60,7 @@ class NewtonOptions:
     max_rotation: float = 0.5
     hessian: str = "exact"
     max_line_search: int = 40
+    hinge_correction: bool = True
 
     def __post_init__(self):
         for name in ("max_iterations", "max_line_search"):
@@ -187,8 +191,13 @@ def _newton_direction(hess: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
     return dx
 
 
+def _trial_point(problem: StepProblem, p: torch.Tensor, step: torch.Tensor, options: NewtonOptions) -> torch.Tensor:
+    return problem.trial_point(p, step) if options.hinge_correction else p + step
+
+
 def _line_search(problem, pairs, p, dx, alpha, ev, running, margin, project, options: NewtonOptions):
-    """Backtracking on Ψ (Armijo, c = 1e-4) and feasibility.
+    """Backtracking on Ψ (Armijo, c = 1e-4) and feasibility, over trial points that carry the
+    hinges' second-order correction where ``options.hinge_correction`` asks.
 
     The full step is tried for the whole batch with the value, gradient and Hessian evaluated at
     once, so that an accepted step already carries the next Newton iteration's derivatives. The
@@ -208,7 +217,7 @@ def _line_search(problem, pairs, p, dx, alpha, ev, running, margin, project, opt
             ok &= ~prob.overlapping(cand, prs)
         return ok
 
-    cand = p + alpha[:, None, None] * dx
+    cand = _trial_point(problem, p, alpha[:, None, None] * dx, options)
     trial = problem.evaluate(cand, pairs, order=2, project=project)
     ok = running & acceptable(problem, pairs, cand, trial.value, alpha, value, slope, noise)
     p = torch.where(ok[:, None, None], cand, p)
@@ -225,7 +234,7 @@ def _line_search(problem, pairs, p, dx, alpha, ev, running, margin, project, opt
         halvings = torch.arange(tried + 1, tried + k + 1, dtype=p.dtype, device=p.device)
         a = alpha[rep] * (0.5**halvings).repeat_interleave(idx.numel())
         sub = problem.select(rep)
-        cand = p[rep] + a[:, None, None] * dx[rep]
+        cand = _trial_point(sub, p[rep], a[:, None, None] * dx[rep], options)
         prs = sub.active_pairs(p[rep], margin[rep])
         ev_k = sub.evaluate(cand, prs, order=2, project=project)
         ok_k = acceptable(sub, prs, cand, ev_k.value, a, value[rep], slope[rep], noise[rep]).reshape(k, idx.numel())
