@@ -13,7 +13,7 @@ actions, compiled pushes with and without the hinges' second-order correction
 pushes end within 1e-6 of each other (the rest took the other branch at a buckling point).
 
 Usage:
-    python bench/forward.py [--batches 1 16 64 256] [--substeps 10] [--repeats 3]
+    python bench/forward.py [--batches 1 16 64 256] [--substeps 10] [--repeats 3] [--hinge-batch 64]
 
 Writes bench/results/forward.json next to this file.
 """

@@ -7,9 +7,9 @@ IPC barrier on exact vertex-to-polygon distances, lagged mollified friction, hin
 constant-velocity predictor made feasible by halving, the same exact-Hessian Newton step with its
 abs-eigenvalue fallback, trust region, the hinges' second-order correction of each trial step,
 Armijo backtracking with the vertex-inside and separating-axis feasibility tests, and the same
-convergence test. Results agree with the torch
-path to round-off (``tests/sim/test_fast_push.py``). Used by :func:`rtg.sim.push` for
-quasi-static simulators on the CPU with the ``"ipc"`` barrier and ``hessian="exact"``.
+convergence test. Results agree with the torch path to round-off (``tests/sim/test_fast_push.py``).
+Used by :func:`rtg.sim.push` for quasi-static simulators on the CPU with the ``"ipc"`` barrier and
+``hessian="exact"``.
 """
 
 from __future__ import annotations
