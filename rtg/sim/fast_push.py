@@ -134,16 +134,25 @@ def _contact(p, i, j, vx, vy, verts, nverts, kappa, s_hat, grad, hess, order, g6
 
 
 @nb.njit(**_JIT)
-def _two_point(p, i, ax, ay, j, bx, by, grad, hess, order, gr0, gr1, h00, h01, h11, g6, h6):
-    """Chain rule for an energy of r = X(a, p_i) - X(b, p_j) with ∇_r = g_r and ∇²_r = H_r."""
+def _offset_jacobian(p, i, ax, ay, j, bx, by, jr):
+    """Writes ``∂r/∂(p_i, p_j)`` of r = X(a, p_i) - X(b, p_j) into ``jr (2, 6)`` (stencil order);
+    returns the rotated anchors ``(R_i a, R_j b)`` as four numbers."""
     ci, si = math.cos(p[i, 2]), math.sin(p[i, 2])
     cj, sj = math.cos(p[j, 2]), math.sin(p[j, 2])
     rax, ray = ci * ax - si * ay, si * ax + ci * ay
     rbx, rby = cj * bx - sj * by, sj * bx + cj * by
-    jr = np.zeros((2, 6))
+    jr[:, :] = 0.0
     jr[0, 0], jr[1, 1], jr[0, 3], jr[1, 4] = 1.0, 1.0, -1.0, -1.0
     jr[0, 2], jr[1, 2] = -ray, rax
     jr[0, 5], jr[1, 5] = rby, -rbx
+    return rax, ray, rbx, rby
+
+
+@nb.njit(**_JIT)
+def _two_point(p, i, ax, ay, j, bx, by, grad, hess, order, gr0, gr1, h00, h01, h11, g6, h6):
+    """Chain rule for an energy of r = X(a, p_i) - X(b, p_j) with ∇_r = g_r and ∇²_r = H_r."""
+    jr = np.empty((2, 6))
+    rax, ray, rbx, rby = _offset_jacobian(p, i, ax, ay, j, bx, by, jr)
     for a in range(6):
         g6[a] = jr[0, a] * gr0 + jr[1, a] * gr1
     if order >= 2:
@@ -397,14 +406,8 @@ def _hinge_stencils(p, model, r, jr):
     for h in range(joints.shape[0]):
         i, j = joints[h, 0], joints[h, 1]
         ax, ay, bx, by = anchors[h, 0, 0], anchors[h, 0, 1], anchors[h, 1, 0], anchors[h, 1, 1]
-        ci, si = math.cos(p[i, 2]), math.sin(p[i, 2])
-        cj, sj = math.cos(p[j, 2]), math.sin(p[j, 2])
-        rax, ray = ci * ax - si * ay, si * ax + ci * ay
-        rbx, rby = cj * bx - sj * by, sj * bx + cj * by
-        r[2 * h], r[2 * h + 1] = rax + p[i, 0] - rbx - p[j, 0], ray + p[i, 1] - rby - p[j, 1]
-        jr[h, :, :] = 0.0
-        jr[h, 0, 0], jr[h, 1, 1], jr[h, 0, 3], jr[h, 1, 4] = 1.0, 1.0, -1.0, -1.0
-        jr[h, 0, 2], jr[h, 1, 2], jr[h, 0, 5], jr[h, 1, 5] = -ray, rax, rby, -rbx
+        r[2 * h], r[2 * h + 1] = _offset(p, i, ax, ay, j, bx, by)
+        _offset_jacobian(p, i, ax, ay, j, bx, by, jr[h])
 
 
 @nb.njit(**_JIT)
