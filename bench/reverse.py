@@ -5,7 +5,7 @@ actions are reversed in one batched ``ReverseSimulator.reverse`` call; then the 
 ``--batch`` goal states go in one call of ``batch × 48`` candidates, as the beam search batches
 them (its rows report wall time per 48-candidate expansion). An untimed expansion of another goal
 state per task runs first (warm-up: numba's cached kernels load, thread pools start). Reported: wall time,
-ms per candidate, converged / infeasible / iteration-cap / saddle counts, SQP iterations of converged
+ms per candidate, converged / infeasible / iteration-cap / saddle / shot-missed counts, SQP iterations of converged
 candidates (median, max), constraint violation and replay gap (median over converged), and
 whether any predecessor overlaps or is non-finite, and how many converged ones are not admissible
 states (`Task.admissible`: a chain with an open hinge), and how many candidates, converged or not,
@@ -98,7 +98,7 @@ def slsqp_peer(task: str = "gathering", goal_seed: int = 0) -> dict:
     body, angle = decode_discrete(act, env.sim.num_bodies - 1)
     disp = env.push_stride * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
     problem = PushTrajectory(env.sim, state, disp, rs.substeps, body=body)
-    v0, _ = rs._initial_guess(problem, state, body)
+    v0, _, _ = rs._initial_guess(problem, state, body)
     free = ~problem.pinned.flatten()
     rows = problem.rows.flatten()
     idx = torch.arange(1)
@@ -149,7 +149,7 @@ def main() -> None:
     args = parser.parse_args()
     rows = []
     print(f"{args.action_mode} actions")
-    print(f"{'task':>10} {'goals':>7} {'s / 48':>7} {'ms/cand':>8} {'conv':>5} {'infeas':>6} {'cap':>4} {'saddle':>6} "
+    print(f"{'task':>10} {'goals':>7} {'s / 48':>7} {'ms/cand':>8} {'conv':>5} {'infeas':>6} {'cap':>4} {'saddle':>6} {'missed':>6} "
           f"{'its med':>7} {'gap med':>9} {'overlap':>7} {'torn':>6} {'≤ 0.02':>6}")
     for task in args.tasks:
         expansion(task, [10_000], args.max_iterations, args.action_mode)  # warm-up, untimed
@@ -161,7 +161,7 @@ def main() -> None:
             its = "-" if r["iterations_median"] is None else f"{r['iterations_median']:.0f}"
             goals = str(seeds[0]) if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]}"
             print(f"{task:>10} {goals:>7} {r['wall_s_per_expansion']:>7.2f} {r['ms_per_candidate']:>8.1f} "
-                  f"{r['converged']:>5} {r['infeasible']:>6} {r['iteration_cap']:>4} {r['saddle']:>6} {its:>7} {gap:>9} "
+                  f"{r['converged']:>5} {r['infeasible']:>6} {r['iteration_cap']:>4} {r['saddle']:>6} {r['shot_missed']:>6} {its:>7} {gap:>9} "
                   f"{r['overlapping_predecessors']:>7} {r['inadmissible_converged']:>6} "
                   f"{r['replayed_within_tolerance']:>6}", flush=True)
     command = (f"python bench/reverse.py --tasks {' '.join(args.tasks)} --goals {args.goals} --batch {args.batch} "

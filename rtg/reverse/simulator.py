@@ -10,6 +10,8 @@ predecessor through the env's own dynamics: the returned transition (``prev_stat
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from tensordict import TensorDict
 
@@ -24,9 +26,16 @@ from rtg.sim.scenes import PARKED, overlapping_pairs
 
 __all__ = ["STATUS", "ReverseSimulator"]
 
+# replay(prev (b, N, 6), rows (b,)) -> {"prev_state", "replayed_state", "push_valid", ...}: the forward
+# replay of candidates `rows` of a reverse call from predecessors `prev`
+Replay = Callable[[torch.Tensor, torch.Tensor], dict]
+
 # the solver's statuses, plus "saddle": the constraints hold, but some sub-step sits at a saddle of the
-# incremental potential, which the forward minimisation slides off (the replay then lands elsewhere)
-STATUS = (*SQP_STATUS, "saddle")
+# incremental potential, which the forward minimisation slides off (the replay then lands elsewhere);
+# and "shot_missed": the shot that starts a hinged scene's SQP missed the state by more than the
+# SQP's basin, so the SQP was not run (the predecessor is the shot's start, a true push that lands
+# as close as its replay gap says)
+STATUS = (*SQP_STATUS, "saddle", "shot_missed")
 
 
 class ReverseSimulator:
@@ -50,7 +59,11 @@ class ReverseSimulator:
             ``chain_iterations`` Levenberg–Marquardt iterations from each of ``chain_slides``
             (fractions of the pusher travel by which the chain is slid back to start) and, with
             ``chain_back_push`` (discrete pushes), from where pushing the given state back (the same
-            body, the opposite direction) leaves the chain.
+            body, the opposite direction) leaves the chain. Only shots that miss by at most
+            ``chain_polish_miss`` go on to the SQP (status ``"shot_missed"`` otherwise): measured on
+            8 ArtManip goal states, every converged SQP started from a shot that missed by < 1e-5,
+            and 84 % of the SQP's iterations went to shots whose own replay landed > 0.05 away, from
+            which none converged.
 
     Example:
         >>> import torch, rtg
@@ -64,7 +77,8 @@ class ReverseSimulator:
 
     def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float | None = None,
                  backend: str = "auto", settle: int = 6, chain_iterations: int = 60,
-                 chain_slides: tuple[float, ...] = (1.0, 0.6), chain_back_push: bool = True):
+                 chain_slides: tuple[float, ...] = (1.0, 0.6), chain_back_push: bool = True,
+                 chain_polish_miss: float = 1e-3):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":
@@ -84,6 +98,9 @@ class ReverseSimulator:
             raise ValueError(f"chain_slides must be a non-empty tuple of fractions in [0, 1], got {chain_slides!r}")
         self.chain_iterations, self.chain_slides = chain_iterations, tuple(float(f) for f in chain_slides)
         self.chain_back_push = bool(chain_back_push)
+        if not chain_polish_miss > 0:
+            raise ValueError(f"chain_polish_miss must be > 0 (math.inf: polish every shot), got {chain_polish_miss!r}")
+        self.chain_polish_miss = float(chain_polish_miss)
         self.coordinates = HingeCoordinates(env.sim.scene) if env.sim.scene.joint_bodies.numel() else None
 
     def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False) -> TensorDict:
@@ -94,7 +111,10 @@ class ReverseSimulator:
         (mean object-centre distance between replay and ``state``), ``converged``, ``status``
         (index into :data:`STATUS`), ``iterations``, ``constraint_violation`` (‖E‖∞) and
         ``controls`` (the tracking controls of the optimised trajectory, ``(h, 3)``); with
-        ``diagnostics`` also ``trajectory`` ``(h+1, N, 3)`` and ``violation_history``.
+        ``diagnostics`` also ``trajectory`` ``(h+1, N, 3)`` and ``violation_history``. Where the SQP
+        does not converge, ``prev_state`` is whichever of its last iterate and its initial guess
+        replays closer to ``state`` (and ``controls``, ``constraint_violation`` and ``trajectory``
+        are those of that one).
 
         A continuous action fixes the pusher start in the world, and few such steps converge; the
         sampled candidates of the continuous variant go through :meth:`reverse_pushes` instead.
@@ -106,15 +126,19 @@ class ReverseSimulator:
             direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
             problem = PushTrajectory(self.sim, flat, self.env.push_stride * direction, self.substeps, body=body,
                                      backend=self.backend)
-            prev, out = self._solve(problem, flat, body, diagnostics)
-            out["replayed_state"], out["push_valid"] = self.env.dynamics.discrete(prev, body, angle)
+
+            def replay(prev: torch.Tensor, rows: torch.Tensor) -> dict:
+                replayed, valid = self.env.dynamics.discrete(prev, body[rows], angle[rows])
+                return {"prev_state": prev, "replayed_state": replayed, "push_valid": valid}
         else:
             action = torch.as_tensor(action, dtype=torch.float64).expand(*lead, 4).reshape(-1, 4)
-            problem = PushTrajectory(self.sim, flat, action[:, 2:], self.substeps, start=action[:, :2],
-                                     backend=self.backend)
-            prev, out = self._solve(problem, flat, None, diagnostics)
-            out["replayed_state"], out["push_valid"] = self.env.dynamics.continuous(prev, action[:, :2], action[:, 2:])
-        return self._result(out, flat, lead)
+            body, problem = None, PushTrajectory(self.sim, flat, action[:, 2:], self.substeps, start=action[:, :2],
+                                                 backend=self.backend)
+
+            def replay(prev: torch.Tensor, rows: torch.Tensor) -> dict:
+                replayed, valid = self.env.dynamics.continuous(prev, action[rows, :2], action[rows, 2:])
+                return {"prev_state": prev, "replayed_state": replayed, "push_valid": valid}
+        return self._result(self._solve(problem, flat, body, replay, diagnostics), lead)
 
     def reverse_pushes(self, state: torch.Tensor, body: torch.Tensor, displacement: torch.Tensor,
                        diagnostics: bool = False) -> TensorDict:
@@ -160,15 +184,17 @@ class ReverseSimulator:
                 displacement.norm(dim=-1) == 0).any():
             raise ValueError(f"displacement must be nonzero with coordinates within ±{stride} (env.push_stride)")
         problem = PushTrajectory(self.sim, flat, displacement, self.substeps, body=body, backend=self.backend)
-        prev, out = self._solve(problem, flat, body, diagnostics)
-        start = pusher_start(self.sim, prev, body, problem.direction)
-        action = torch.cat([start, displacement], -1).to(self.env.action_spec.dtype)
         box = self.env.action_spec_unbatched.space
-        inside = ((action >= box.low) & (action <= box.high)).all(-1)
-        replay = action.double()  # the stored action, exactly as env.step reads it
-        out["replayed_state"], valid = self.env.dynamics.continuous(prev, replay[:, :2], replay[:, 2:])
-        out["push_valid"], out["action"] = valid & inside, action
-        return self._result(out, flat, lead)
+
+        def replay(prev: torch.Tensor, rows: torch.Tensor) -> dict:
+            start = pusher_start(self.sim, prev, body[rows], problem.direction[rows])
+            action = torch.cat([start, displacement[rows]], -1).to(self.env.action_spec.dtype)
+            inside = ((action >= box.low) & (action <= box.high)).all(-1)
+            stored = action.double()  # the stored action, exactly as env.step reads it
+            replayed, valid = self.env.dynamics.continuous(prev, stored[:, :2], stored[:, 2:])
+            return {"prev_state": prev, "replayed_state": replayed, "push_valid": valid & inside, "action": action}
+
+        return self._result(self._solve(problem, flat, body, replay, diagnostics), lead)
 
     def _flat(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
         state = torch.as_tensor(state).to(torch.float64)
@@ -177,35 +203,72 @@ class ReverseSimulator:
             raise ValueError(f"state must have shape (..., {n}, 6), got {tuple(state.shape)}")
         return state.reshape(-1, n, 6), state.shape[:-2]
 
-    def _solve(self, problem: PushTrajectory, flat: torch.Tensor, body: torch.Tensor | None, diagnostics: bool
-               ) -> tuple[torch.Tensor, dict]:
-        """The SQP from the initial guess: the predecessor states ``(B, N, 6)`` and the solver's outputs."""
-        v0, plausible = self._initial_guess(problem, flat, body)
+    def _solve(self, problem: PushTrajectory, flat: torch.Tensor, body: torch.Tensor | None, replay: Replay,
+               diagnostics: bool) -> dict:
+        """The SQP from the initial guess, and the forward replay of the predecessor it gives.
+
+        Where the SQP does not converge, its last iterate is no better a start than the initial guess
+        (often worse: measured on 8 ArtManip goal states, the shots' own starts replay within the gap
+        tolerance for 45 of 384 candidates, the failed SQP iterates for 19), so both are replayed
+        and the predecessor is the one whose replay lands closer (a valid push at an admissible
+        state first). Returns the outputs of :meth:`reverse`, ``gap`` included.
+        """
+        v0, plausible, polish = self._initial_guess(problem, flat, body)
         gradient = self.objective_gradient(problem)
         staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, gradient,
                                problem.pinned, problem.rows)
-        result = solve_sqp(staged, v0, self.options, active=plausible)
+        result = solve_sqp(staged, v0, self.options, active=polish)
         status = result.status.clone()
-        rows = (status == STATUS.index("converged")).nonzero().squeeze(-1)
+        status[plausible & ~polish] = STATUS.index("shot_missed")
+        converged = status == STATUS.index("converged")
+        rows = converged.nonzero().squeeze(-1)
         if rows.numel():
             status[rows[self._at_saddle(problem, result.v[rows], rows)]] = STATUS.index("saddle")
-        p = problem.poses(result.v)
-        prev = torch.zeros_like(flat)
-        prev[:, :, :3] = p[:, 0]
-        prev[:, 0, :3] = torch.tensor([*PARKED, 0.0], dtype=prev.dtype)
-        out = {"prev_state": prev, "converged": status == STATUS.index("converged"), "status": status,
-               "iterations": result.iterations, "constraint_violation": result.violation,
-               "controls": self._controls(problem, result.v)}
+        v, violation = result.v.clone(), result.violation.clone()
+        everyone = torch.arange(flat.shape[0])
+        out = replay(self._predecessor(problem, v, flat), everyone)
+        score = self._replay_score(out, flat)
+        retry = (polish & (status != STATUS.index("converged"))).nonzero().squeeze(-1)
+        if retry.numel():
+            alternative = replay(self._predecessor(problem, v0[retry], flat[retry]), retry)
+            closer = self._replay_score(alternative, flat[retry]) < score[retry]
+            rows = retry[closer]
+            v[rows] = v0[rows]
+            violation[rows] = problem.constraints(v0[rows], rows).abs().amax((-1, -2))
+            for key, value in alternative.items():
+                out[key][rows] = value[closer]
+        out["gap"] = self._gap(out["replayed_state"], flat)
+        out.update({"converged": status == STATUS.index("converged"), "status": status,
+                    "iterations": result.iterations, "constraint_violation": violation,
+                    "controls": self._controls(problem, v)})
         if diagnostics:
-            out["trajectory"] = p
+            out["trajectory"] = problem.poses(v)
             out["violation_history"] = torch.stack(result.history, -1) if result.history else result.violation[:, None]
-        return prev, out
+        return out
 
     @staticmethod
-    def _result(out: dict, flat: torch.Tensor, lead: torch.Size) -> TensorDict:
-        out["gap"] = (out["replayed_state"][:, 1:, :2] - flat[:, 1:, :2]).norm(dim=-1).mean(-1)
+    def _predecessor(problem: PushTrajectory, v: torch.Tensor, flat: torch.Tensor) -> torch.Tensor:
+        """The predecessor states ``(b, N, 6)`` of stage variables ``v``: first-stage poses, at rest,
+        the pusher parked."""
+        prev = torch.zeros_like(flat)
+        prev[:, :, :3] = problem.poses(v)[:, 0]
+        prev[:, 0, :3] = torch.tensor([*PARKED, 0.0], dtype=prev.dtype)
+        return prev
+
+    @staticmethod
+    def _gap(replayed: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``(b,)`` mean object-centre distance between replayed and requested states."""
+        return (replayed[:, 1:, :2] - target[:, 1:, :2]).norm(dim=-1).mean(-1)
+
+    def _replay_score(self, replayed: dict, target: torch.Tensor) -> torch.Tensor:
+        """The replay gap, ∞ where the push was invalid or its start is not an admissible state."""
+        usable = replayed["push_valid"] & self.env.task.admissible(replayed["prev_state"])
+        return torch.where(usable, self._gap(replayed["replayed_state"], target), torch.inf)
+
+    @staticmethod
+    def _result(out: dict, lead: torch.Size) -> TensorDict:
         if lead:
-            return TensorDict(out, batch_size=[flat.shape[0]]).reshape(*lead)
+            return TensorDict(out, batch_size=[out["gap"].shape[0]]).reshape(*lead)
         return TensorDict({k: v[0] for k, v in out.items()}, batch_size=[])
 
     @staticmethod
@@ -238,7 +301,9 @@ class ReverseSimulator:
                                 problem.displacement.repeat_interleave(h, 0)).reshape(B, h, 3)
 
     def _initial_guess(self, problem: PushTrajectory, end: torch.Tensor, body: torch.Tensor | None):
-        """A collision-free straight push ending at ``end``, and whether one was found.
+        """A collision-free straight push ending at ``end``, whether one was found, and which
+        candidates the SQP should start from it (all found ones, except hinged scenes' shots that
+        missed by more than ``chain_polish_miss``).
 
         The pushed body (and every body its swept path runs into, transitively) slides back along
         the push by the pusher travel, keeping a gap of d̂/2 to the pusher so that the contact
@@ -277,23 +342,24 @@ class ReverseSimulator:
         v = problem.pack(poses, q)
         plausible = problem.valid(v, torch.arange(B))
         if self.coordinates is not None and self.chain_iterations:
-            settled, better = self._shot_chains(problem, end, pushed)
-        elif self.settle:
+            shot, landed, miss = self._shot_chains(problem, end, pushed)
+            v[landed] = shot[landed]
+            return v, plausible | landed, landed & (miss <= self.chain_polish_miss)
+        if self.settle:
             settled, better = self._settled(problem, end, poses, pushed)
-        else:
-            return v, plausible
-        v[better] = settled[better]
-        return v, plausible | better
+            v[better] = settled[better]
+            plausible |= better
+        return v, plausible, plausible
 
     def _shot_chains(self, problem: PushTrajectory, end: torch.Tensor, pushed: torch.Tensor
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The guess for scenes with hinges: the push shot from a closed chain (:mod:`rtg.reverse.shooting`).
 
         The pushed bodies (with their chains) start slid back along the push by each fraction of
         ``chain_slides`` of the pusher travel, and (``chain_back_push``) where the push reversed
         leaves them; the shot with the smallest miss is kept: its
         simulated trajectory, with the last stage set to the given end (the difference is the miss).
-        Returns the stage variables and whether a collision-free shot was found.
+        Returns the stage variables, whether a collision-free shot was found, and its miss.
         """
         B, h, n = end.shape[0], problem.h, problem.bodies
         pushed = self._with_chains(pushed)
@@ -337,7 +403,7 @@ class ReverseSimulator:
         miss[..., 2] = torch.atan2(torch.sin(miss[..., 2]), torch.cos(miss[..., 2]))
         traj[:, :, 1:] += (torch.arange(h + 1, dtype=end.dtype) / h)[None, :, None, None] * miss[:, None]
         v = problem.pack(traj, start)
-        return v, torch.isfinite(shot.miss[best]) & problem.valid(v, torch.arange(B))
+        return v, torch.isfinite(shot.miss[best]) & problem.valid(v, torch.arange(B)), shot.miss[best]
 
     def _settled(self, problem: PushTrajectory, end: torch.Tensor, poses: torch.Tensor, pushed: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -11,6 +11,7 @@ from rtg.reverse.sqp import StagedProblem, solve_sqp
 from rtg.search import GAP_TOLERANCE
 from rtg.sim import pusher_start
 from rtg.sim.push import tracking_control
+from rtg.sim.scenes import PARKED
 from tests.reverse.pushes import chain_pushes
 
 f64 = torch.float64
@@ -59,7 +60,7 @@ def test_compiled_constraints_equal_the_torch_reference():
     body, angle = decode_discrete(actions, 6)
     d = 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
     torch_p, compiled_p = (PushTrajectory(env.sim, states, d, 10, body=body, backend=b) for b in ("torch", "compiled"))
-    v, _ = ReverseSimulator(env)._initial_guess(torch_p, states, body)
+    v, _, _ = ReverseSimulator(env)._initial_guess(torch_p, states, body)
     v = v + 1e-3 * torch.randn(v.shape, generator=torch.Generator().manual_seed(0), dtype=f64) * ~torch_p.pinned
     idx = torch.arange(48)
     ok = torch_p.valid(v, idx)
@@ -187,12 +188,53 @@ def test_a_saddle_of_the_step_potential_is_not_a_converged_predecessor():
     # but at an unstable equilibrium that the forward push leaves, so their replay lands elsewhere.
     env = rtg.make_env("gathering", num_envs=1, seed=0)
     goal = env.task.sample_goal_states(1, torch.Generator().manual_seed(3))
-    out = ReverseSimulator(env).reverse(goal.expand(48, -1, -1).clone(), torch.arange(48))
+    states, actions = goal.expand(48, -1, -1).clone(), torch.arange(48)
+    out = ReverseSimulator(env).reverse(states, actions)
     saddle = out["status"] == STATUS.index("saddle")
-    assert saddle.nonzero().squeeze(-1).tolist() == [36, 47]
-    assert (out["constraint_violation"][saddle] <= 1e-9).all() and not out["converged"][saddle].any()
-    assert (out["gap"][saddle] > GAP_TOLERANCE).all()  # the physical consequence, measured by replay
+    assert saddle.nonzero().squeeze(-1).tolist() == [36, 47] and not out["converged"][saddle].any()
     assert out["converged"].any() and (out["gap"][out["converged"]] < 1e-6).all()
+    # the saddle trajectory itself (an SQP capped at its converged iterate) replays elsewhere, so the
+    # initial guess, which replays closer, is what comes back
+    rs = ReverseSimulator(env)
+    body, angle = decode_discrete(actions[saddle], 6)
+    problem = PushTrajectory(env.sim, states[saddle], 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1),
+                             rs.substeps, body=body)
+    v0, _, _ = rs._initial_guess(problem, states[saddle], body)
+    staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, rs.objective_gradient(problem),
+                           problem.pinned, problem.rows)
+    v = solve_sqp(staged, v0, rs.options).v
+    assert (problem.constraints(v, torch.arange(2)).abs().amax((-1, -2)) <= 1e-9).all()
+    prev = torch.zeros_like(states[saddle])
+    prev[:, :, :3] = problem.poses(v)[:, 0]
+    prev[:, 0, :2] = torch.tensor(PARKED, dtype=f64)
+    replayed, _ = env.dynamics.discrete(prev, body, angle)
+    saddle_gap = (replayed[:, 1:, :2] - states[saddle][:, 1:, :2]).norm(dim=-1).mean(-1)
+    assert (saddle_gap > GAP_TOLERANCE).all() and (out["gap"][saddle] < saddle_gap).all()
+
+
+def test_a_failed_sqp_returns_whichever_of_its_iterate_and_its_guess_replays_closer():
+    env = rtg.make_env("gathering", num_envs=1, seed=0)
+    goal = env.task.sample_goal_states(1, torch.Generator().manual_seed(0))
+    states, actions = goal.expand(48, -1, -1).clone(), torch.arange(48)
+    rs = ReverseSimulator(env, SQPOptions(max_iterations=3))  # capped: most candidates stop unconverged
+    out = rs.reverse(states, actions)
+    body, angle = decode_discrete(actions, 6)
+    problem = PushTrajectory(env.sim, states, 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1),
+                             rs.substeps, body=body)
+    v0, plausible, _ = rs._initial_guess(problem, states, body)
+    prev = torch.zeros_like(states)
+    prev[:, :, :3] = problem.poses(v0)[:, 0]
+    prev[:, 0, :2] = torch.tensor(PARKED, dtype=f64)
+    replayed, valid = env.dynamics.discrete(prev, body, angle)
+    guess_gap = (replayed[:, 1:, :2] - states[:, 1:, :2]).norm(dim=-1).mean(-1)
+    failed = plausible & valid & ~out["converged"]
+    assert failed.sum() >= 10
+    assert (out["gap"][failed] <= guess_gap[failed] + 1e-12).all()
+    took_guess = (out["prev_state"] - prev).abs().amax((-1, -2)) == 0
+    assert (took_guess & failed).any() and (~took_guess & failed).any()
+    # what comes back is still a true transition: env.step from prev_state gives replayed_state
+    again, _ = env.dynamics.discrete(out["prev_state"], body, angle)
+    assert torch.equal(again, out["replayed_state"])
 
 
 def test_a_nearly_feasible_start_converges_at_once():
@@ -268,7 +310,7 @@ def test_the_shooting_guess_of_a_push_in_free_space_is_the_forward_push():
         body, angle = decode_discrete(torch.tensor([2]), 6)
         disp = 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
         problem = PushTrajectory(env.sim, s1, disp, rs.substeps, body=body)
-        v, plausible = rs._initial_guess(problem, s1, body)
+        v, plausible, _ = rs._initial_guess(problem, s1, body)
         assert bool(plausible[0])
         misses[rounds] = float(problem.constraints(v, torch.arange(1)).abs().max())
     assert misses[8] <= 1e-5 < 1.0 < misses[1]  # 1e-5: the forward push's own Newton tolerance

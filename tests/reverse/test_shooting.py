@@ -92,7 +92,7 @@ def test_chain_pushes_are_recovered_from_the_initial_guess():
     assert int(converged.sum()) >= 8
     assert (out["gap"][converged] < 1e-5).all()
     assert env.task.admissible(out["prev_state"][converged]).all()
-    assert all(STATUS[i] in ("converged", "infeasible", "iteration_cap", "saddle") for i in out["status"].tolist())
+    assert all(STATUS[i] in ("converged", "infeasible", "iteration_cap", "saddle", "shot_missed") for i in out["status"].tolist())
 
 
 def test_the_coordinates_jacobian_matches_autograd():
