@@ -116,7 +116,8 @@ Jacobian = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor], to
 
 def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int = 60, tolerance: float = 1e-9,
           window: int = 10, length_scale: float = 0.5, max_step: float = 0.5, fd_step: float = 1e-6,
-          jacobian: Jacobian | None = None, history: list[torch.Tensor] | None = None) -> Shot:
+          jacobian: Jacobian | None = None, history: list[torch.Tensor] | None = None,
+          give_up: tuple[tuple[int, float], ...] = ()) -> Shot:
     """Levenberg–Marquardt on ``z`` so that ``forward`` ends at ``end``.
 
     Args:
@@ -134,6 +135,8 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
             differences (``fd_step``), refreshed where steps keep failing and otherwise kept current
             by Broyden's rank-one update.
         history: if given, the ``(B,)`` misses after every iteration are appended to it.
+        give_up: ``(iteration, miss)`` pairs: a candidate whose miss is still above ``miss`` after
+            ``iteration`` iterations stops there (a shot that far off so late seldom lands).
 
     Returns:
         :class:`Shot`; ``miss`` is the 2-norm of the end-pose error (positions, and angles × ``length_scale``).
@@ -180,6 +183,9 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
         if it and it % window == 0:
             stalled |= cost > 0.81 * reference  # the miss (√cost) fell by less than 10 %
             reference = cost.clone()
+        for after, miss in give_up:
+            if it == after:
+                stalled |= cost > miss ** 2
         going = torch.isfinite(cost) & (cost > tolerance ** 2) & ~stalled
         rows = (going & refresh).nonzero().squeeze(-1)
         if rows.numel() and jacobian is not None:

@@ -64,6 +64,12 @@ class ReverseSimulator:
             8 ArtManip goal states, every converged SQP started from a shot that missed by < 1e-5,
             and 84 % of the SQP's iterations went to shots whose own replay landed > 0.05 away, from
             which none converged.
+            ``chain_give_up``: ``(iteration, miss)`` pairs; a shot still missing by more than
+            ``miss`` after ``iteration`` LM iterations stops there. Measured on 16 held-out
+            ArtManip goal states (768 candidates, side by side in one process): the default takes
+            2.11 instead of 5.00 s per 48-candidate expansion, and 70 instead of 83 candidates
+            replay within the gap tolerance (``((10, 1.0), (20, 0.5))``: 2.72 s and 75; ``()``:
+            every shot runs until it lands or stalls).
 
     Example:
         >>> import torch, rtg
@@ -78,7 +84,8 @@ class ReverseSimulator:
     def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float | None = None,
                  backend: str = "auto", settle: int = 6, chain_iterations: int = 60,
                  chain_slides: tuple[float, ...] = (1.0, 0.6), chain_back_push: bool = True,
-                 chain_polish_miss: float = 1e-3):
+                 chain_polish_miss: float = 1e-3,
+                 chain_give_up: tuple[tuple[int, float], ...] = ((5, 1.5), (10, 1.0), (20, 0.5))):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":
@@ -101,6 +108,9 @@ class ReverseSimulator:
         if not chain_polish_miss > 0:
             raise ValueError(f"chain_polish_miss must be > 0 (math.inf: polish every shot), got {chain_polish_miss!r}")
         self.chain_polish_miss = float(chain_polish_miss)
+        if any(len(rule) != 2 or not (isinstance(rule[0], int) and rule[0] > 0 and rule[1] > 0) for rule in chain_give_up):
+            raise ValueError(f"chain_give_up must hold (iteration > 0, miss > 0) pairs, got {chain_give_up!r}")
+        self.chain_give_up = tuple((int(k), float(m)) for k, m in chain_give_up)
         self.coordinates = HingeCoordinates(env.sim.scene) if env.sim.scene.joint_bodies.numel() else None
 
     def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False) -> TensorDict:
@@ -396,7 +406,7 @@ class ReverseSimulator:
             return (d_end @ self.coordinates.object_jacobian(z, template[rows])).unflatten(1, (n - 1, 3))
 
         shot = shoot(forward, self.coordinates.reduce(poses), end[:, :, :3].repeat(K, 1, 1), self.chain_iterations,
-                     jacobian=jacobian)
+                     jacobian=jacobian, give_up=self.chain_give_up)
         best = shot.miss.reshape(K, B).argmin(0) * B + torch.arange(B)
         traj, start = shot.trajectory[best], shot.start[best]
         miss = end[:, 1:, :3] - traj[:, -1, 1:]

@@ -63,6 +63,33 @@ def test_shoot_solves_a_smooth_nonlinear_map_to_its_root(exact):
     assert (shot.z - root).abs().max() < 1e-6
 
 
+def test_shoot_gives_up_on_a_candidate_still_far_off_and_leaves_the_others_alone():
+    # the end poses are the coordinates themselves, except candidate 1's root x, which stays at 2
+    coords = HingeCoordinates(hinged_chain(2))
+    template = torch.zeros(2, 3, 3, dtype=f64)
+
+    def run(give_up):
+        evaluated = torch.zeros(2, dtype=torch.long)
+
+        def forward(z, rows):
+            evaluated.index_add_(0, rows, torch.ones_like(rows))
+            z = torch.where((rows == 1)[:, None] & (torch.arange(z.shape[1]) == 0), 2.0, z)
+            p = coords.poses(z, template[rows])
+            return p[:, None], torch.zeros(len(rows), 2, dtype=f64), torch.ones(len(rows), dtype=torch.bool)
+
+        end = coords.poses(torch.zeros(2, coords.size, dtype=f64), template)
+        history = []
+        shot = shoot(forward, torch.full((2, coords.size), 0.3, dtype=f64), end, iterations=30, history=history,
+                     give_up=give_up)
+        return shot, evaluated, torch.stack(history)
+
+    plain, plain_evaluations, _ = run(())
+    shot, evaluations, history = run(((3, 1.0),))
+    assert shot.miss[0] < 1e-9 and torch.equal(shot.z[0], plain.z[0])  # the landing candidate is untouched
+    assert (history[3:, 1] == history[2, 1]).all() and history[2, 1] > 1.0  # candidate 1 stopped after 3 iterations
+    assert evaluations[1] < plain_evaluations[1]
+
+
 def test_push_sensitivity_matches_finite_differences_of_the_push():
     env, s0, _, problem, v, converged = chain_pushes(count=3)
     assert converged.all()
