@@ -66,9 +66,9 @@ class ReverseSimulator:
             which none converged.
             ``chain_give_up``: ``(iteration, miss)`` pairs; a shot still missing by more than
             ``miss`` after ``iteration`` LM iterations stops there. Measured on 16 held-out
-            ArtManip goal states (768 candidates, side by side in one process): the default takes
-            2.11 instead of 5.00 s per 48-candidate expansion, and 70 instead of 83 candidates
-            replay within the gap tolerance (``((10, 1.0), (20, 0.5))``: 2.72 s and 75; ``()``:
+            ArtManip goal states (768 candidates, ``bench/chain_give_up.py``): the default takes
+            2.05 instead of 4.88 s per 48-candidate expansion, and 70 instead of 83 candidates
+            replay within the gap tolerance (``((10, 1.0), (20, 0.5))``: 2.66 s and 75; ``()``:
             every shot runs until it lands or stalls).
 
     Example:
@@ -108,7 +108,8 @@ class ReverseSimulator:
         if not chain_polish_miss > 0:
             raise ValueError(f"chain_polish_miss must be > 0 (math.inf: polish every shot), got {chain_polish_miss!r}")
         self.chain_polish_miss = float(chain_polish_miss)
-        if any(len(rule) != 2 or not (isinstance(rule[0], int) and rule[0] > 0 and rule[1] > 0) for rule in chain_give_up):
+        if any(len(rule) != 2 or not (isinstance(rule[0], int) and rule[0] > 0 and rule[1] > 0)
+               for rule in chain_give_up):
             raise ValueError(f"chain_give_up must hold (iteration > 0, miss > 0) pairs, got {chain_give_up!r}")
         self.chain_give_up = tuple((int(k), float(m)) for k, m in chain_give_up)
         self.coordinates = HingeCoordinates(env.sim.scene) if env.sim.scene.joint_bodies.numel() else None
