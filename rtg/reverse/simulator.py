@@ -108,7 +108,8 @@ class ReverseSimulator:
         if not chain_polish_miss > 0:
             raise ValueError(f"chain_polish_miss must be > 0 (math.inf: polish every shot), got {chain_polish_miss!r}")
         self.chain_polish_miss = float(chain_polish_miss)
-        if any(len(rule) != 2 or not (isinstance(rule[0], int) and rule[0] > 0 and rule[1] > 0)
+        if any(not isinstance(rule, (tuple, list)) or len(rule) != 2 or not (
+                isinstance(rule[0], int) and rule[0] > 0 and isinstance(rule[1], (int, float)) and rule[1] > 0)
                for rule in chain_give_up):
             raise ValueError(f"chain_give_up must hold (iteration > 0, miss > 0) pairs, got {chain_give_up!r}")
         self.chain_give_up = tuple((int(k), float(m)) for k, m in chain_give_up)
@@ -231,8 +232,7 @@ class ReverseSimulator:
         result = solve_sqp(staged, v0, self.options, active=polish)
         status = result.status.clone()
         status[plausible & ~polish] = STATUS.index("shot_missed")
-        converged = status == STATUS.index("converged")
-        rows = converged.nonzero().squeeze(-1)
+        rows = (status == STATUS.index("converged")).nonzero().squeeze(-1)
         if rows.numel():
             status[rows[self._at_saddle(problem, result.v[rows], rows)]] = STATUS.index("saddle")
         v, violation = result.v.clone(), result.violation.clone()

@@ -129,3 +129,12 @@ def test_the_coordinates_jacobian_matches_autograd():
     exact = torch.stack([torch.autograd.functional.jacobian(lambda x: coords.poses(x[None], t[None])[0, 1:].flatten(), x)
                          for x, t in zip(z, template)])
     assert torch.allclose(coords.object_jacobian(z, template), exact, atol=1e-8)
+
+
+@pytest.mark.parametrize("kwargs, name", [({"chain_give_up": ((0, 1.0),)}, "chain_give_up"),
+                                          ({"chain_give_up": (5,)}, "chain_give_up"),
+                                          ({"chain_give_up": ((5, -1.0),)}, "chain_give_up"),
+                                          ({"chain_polish_miss": 0.0}, "chain_polish_miss")])
+def test_the_reverse_simulator_names_a_bad_chain_setting(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        ReverseSimulator(rtg.make_env("artmanip", seed=0), **kwargs)
