@@ -28,6 +28,8 @@ import rtg
 from rtg.reverse import ReverseSimulator
 from rtg.search import GAP_TOLERANCE
 
+from reverse import within_tolerance  # bench/reverse.py, beside this file
+
 DEFAULT = inspect.signature(ReverseSimulator).parameters["chain_give_up"].default
 RULES = {"default": DEFAULT, "10:1.0 20:0.5": ((10, 1.0), (20, 0.5)), "none": ()}
 
@@ -51,7 +53,7 @@ def main() -> None:
             t0 = time.perf_counter()
             out = ReverseSimulator(env, chain_give_up=rule).reverse(states, actions)
             wall = (time.perf_counter() - t0) / len(seeds)
-            ok = out["push_valid"] & env.task.admissible(out["prev_state"]) & (out["gap"] <= GAP_TOLERANCE)
+            ok = within_tolerance(env, out)
             total = totals[name]
             total["s_per_expansion"] += wall / args.batches
             total["within_tolerance"] += int(ok.sum())

@@ -49,6 +49,12 @@ from rtg.search import GAP_TOLERANCE, sample_pushes
 CANDIDATES = 48  # per expansion in continuous mode, as in the discrete one
 
 
+def within_tolerance(env, out) -> torch.Tensor:
+    """Candidates whose replay lands within ``GAP_TOLERANCE`` from a valid push at an admissible
+    predecessor: what ``beam_search(require_converged=False)`` may expand."""
+    return out["push_valid"] & env.task.admissible(out["prev_state"]) & (out["gap"] <= GAP_TOLERANCE)
+
+
 def expansion(task: str, goal_seeds: list[int], max_iterations: int, action_mode: str = "discrete") -> dict:
     """Every action (or 48 sampled pushes) of each goal state ``task.sample_goal_states(1, seed)``, in one call."""
     env = rtg.make_env(task, num_envs=1, seed=0, action_mode=action_mode)
@@ -78,8 +84,7 @@ def expansion(task: str, goal_seeds: list[int], max_iterations: int, action_mode
         "overlapping_predecessors": int(env.task.overlaps(out["prev_state"]).sum()),
         "inadmissible_converged": int((conv & ~env.task.admissible(out["prev_state"])).sum()),  # e.g. torn chains
         # what the beam search may expand with require_converged=False: valid, admissible, replayed within 0.02
-        "replayed_within_tolerance": int((out["push_valid"] & env.task.admissible(out["prev_state"])
-                                          & (out["gap"] <= GAP_TOLERANCE)).sum()),
+        "replayed_within_tolerance": int(within_tolerance(env, out).sum()),
         "non_finite": bool(~torch.isfinite(out["prev_state"]).all()),
     }
 

@@ -27,6 +27,15 @@ def _isolated_push(physics=None, action=0, seed=1):
     return env, s0, env.step(td)["next", "state"]
 
 
+def _replay_gap(env, problem, v, states, body, angle):
+    """Replay gap and push validity of the predecessors at the first stage of ``v`` (pusher parked)."""
+    prev = torch.zeros_like(states)
+    prev[:, :, :3] = problem.poses(v)[:, 0]
+    prev[:, 0, :2] = torch.tensor(PARKED, dtype=f64)
+    replayed, valid = env.dynamics.discrete(prev, body, angle)
+    return (replayed[:, 1:, :2] - states[:, 1:, :2]).norm(dim=-1).mean(-1), valid, prev
+
+
 def _forward_trajectory(env, s0, action, backend="auto"):
     """Sub-step poses of the forward push (torch backend), in the reverse problem's layout."""
     sim = env.sim
@@ -204,11 +213,7 @@ def test_a_saddle_of_the_step_potential_is_not_a_converged_predecessor():
                            problem.pinned, problem.rows)
     v = solve_sqp(staged, v0, rs.options).v
     assert (problem.constraints(v, torch.arange(2)).abs().amax((-1, -2)) <= 1e-9).all()
-    prev = torch.zeros_like(states[saddle])
-    prev[:, :, :3] = problem.poses(v)[:, 0]
-    prev[:, 0, :2] = torch.tensor(PARKED, dtype=f64)
-    replayed, _ = env.dynamics.discrete(prev, body, angle)
-    saddle_gap = (replayed[:, 1:, :2] - states[saddle][:, 1:, :2]).norm(dim=-1).mean(-1)
+    saddle_gap, _, _ = _replay_gap(env, problem, v, states[saddle], body, angle)
     assert (saddle_gap > GAP_TOLERANCE).all() and (out["gap"][saddle] < saddle_gap).all()
 
 
@@ -222,11 +227,7 @@ def test_a_failed_sqp_returns_whichever_of_its_iterate_and_its_guess_replays_clo
     problem = PushTrajectory(env.sim, states, 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1),
                              rs.substeps, body=body)
     v0, plausible, _ = rs._initial_guess(problem, states, body)
-    prev = torch.zeros_like(states)
-    prev[:, :, :3] = problem.poses(v0)[:, 0]
-    prev[:, 0, :2] = torch.tensor(PARKED, dtype=f64)
-    replayed, valid = env.dynamics.discrete(prev, body, angle)
-    guess_gap = (replayed[:, 1:, :2] - states[:, 1:, :2]).norm(dim=-1).mean(-1)
+    guess_gap, valid, prev = _replay_gap(env, problem, v0, states, body, angle)
     failed = plausible & valid & ~out["converged"]
     assert failed.sum() >= 10
     assert (out["gap"][failed] <= guess_gap[failed] + 1e-12).all()
