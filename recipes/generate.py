@@ -49,12 +49,14 @@ def main() -> None:
     parser.add_argument("--require-converged", action=argparse.BooleanOptionalAction,
                         default=default["require_converged"],
                         help="expand only candidates the SQP certified (default: the replay gap alone decides)")
+    parser.add_argument("--focus-shots", action=argparse.BooleanOptionalAction, default=default["focus_shots"],
+                        help="hinged scenes: the full chain shot only for candidates that start closer to the target")
     args = parser.parse_args()
     try:
         meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,
                                 args.gap_tolerance, args.pairs, args.seed, patience=args.patience, workers=args.workers,
                                 action_mode=args.action_mode, candidates=args.candidates,
-                                require_converged=args.require_converged)
+                                require_converged=args.require_converged, focus_shots=args.focus_shots)
     except ValueError as err:
         parser.error(str(err))
     text = summary_table(meta)

@@ -136,7 +136,8 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
             by Broyden's rank-one update.
         history: if given, the ``(B,)`` misses after every iteration are appended to it.
         give_up: ``(iteration, miss)`` pairs: a candidate whose miss is still above ``miss`` after
-            ``iteration`` iterations stops there (a shot that far off so late seldom lands).
+            ``iteration`` iterations stops there (a shot that far off so late seldom lands);
+            ``miss`` is a number or a ``(B,)`` tensor of per-candidate thresholds.
 
     Returns:
         :class:`Shot`; ``miss`` is the 2-norm of the end-pose error (positions, and angles × ``length_scale``).
@@ -185,7 +186,7 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
             reference = cost.clone()
         for after, miss in give_up:
             if it == after:
-                stalled |= cost > miss ** 2
+                stalled |= cost > torch.as_tensor(miss, dtype=cost.dtype) ** 2
         going = torch.isfinite(cost) & (cost > tolerance ** 2) & ~stalled
         rows = (going & refresh).nonzero().squeeze(-1)
         if rows.numel() and jacobian is not None:

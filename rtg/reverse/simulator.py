@@ -29,6 +29,9 @@ __all__ = ["STATUS", "ReverseSimulator"]
 # replay(prev (b, N, 6), rows (b,)) -> {"prev_state", "replayed_state", "push_valid", ...}: the forward
 # replay of candidates `rows` of a reverse call from predecessors `prev`
 Replay = Callable[[torch.Tensor, torch.Tensor], dict]
+# priority(start (b, N, 6), rows (b,)) -> (b,) bool: which shots, starting at `start`, of candidates `rows`
+# of a reverse call are worth the full chain shot (see ReverseSimulator.reverse)
+Priority = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 # the solver's statuses, plus "saddle": the constraints hold, but some sub-step sits at a saddle of the
 # incremental potential, which the forward minimisation slides off (the replay then lands elsewhere);
@@ -57,9 +60,12 @@ class ReverseSimulator:
             Where the scene has hinges, the guess is shot in hinge coordinates instead
             (:func:`rtg.reverse.shooting.shoot`, see ``_shot_chains``), for up to
             ``chain_iterations`` Levenberg–Marquardt iterations from each of ``chain_slides``
-            (fractions of the pusher travel by which the chain is slid back to start) and, with
-            ``chain_back_push`` (discrete pushes), from where pushing the given state back (the same
-            body, the opposite direction) leaves the chain. Only shots that miss by at most
+            (fractions of the pusher travel by which the chain is slid back to start; may be empty
+            with the back push) and, with ``chain_back_push`` (discrete pushes), from where pushing
+            the given state back (the same body, the opposite direction) leaves the chain. The
+            back push alone (``chain_slides=()``, what :func:`rtg.search.beam_search` uses) takes
+            48 % of the time on 96 ArtManip forward pushes from p(s0) and recovers 53 of them
+            within the gap tolerance, against 80 (23 converged against 54). Only shots that miss by at most
             ``chain_polish_miss`` go on to the SQP (status ``"shot_missed"`` otherwise): measured on
             8 ArtManip goal states, every converged SQP started from a shot that missed by < 1e-5,
             and 84 % of the SQP's iterations went to shots whose own replay landed > 0.05 away, from
@@ -69,7 +75,8 @@ class ReverseSimulator:
             ArtManip goal states (768 candidates, ``bench/chain_give_up.py``): the default takes
             2.05 instead of 4.88 s per 48-candidate expansion, and 70 instead of 83 candidates
             replay within the gap tolerance (``((10, 1.0), (20, 0.5))``: 2.66 s and 75; ``()``:
-            every shot runs until it lands or stalls).
+            every shot runs until it lands or stalls). ``chain_quick_give_up``: the rule for the
+            shots that a call's ``priority`` leaves out (see :meth:`reverse`).
 
     Example:
         >>> import torch, rtg
@@ -85,7 +92,8 @@ class ReverseSimulator:
                  backend: str = "auto", settle: int = 6, chain_iterations: int = 60,
                  chain_slides: tuple[float, ...] = (1.0, 0.6), chain_back_push: bool = True,
                  chain_polish_miss: float = 1e-3,
-                 chain_give_up: tuple[tuple[int, float], ...] = ((5, 1.5), (10, 1.0), (20, 0.5))):
+                 chain_give_up: tuple[tuple[int, float], ...] = ((5, 1.5), (10, 1.0), (20, 0.5)),
+                 chain_quick_give_up: tuple[tuple[int, float], ...] = ((2, 1.0), (5, 0.5), (10, 0.2))):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":
@@ -101,21 +109,28 @@ class ReverseSimulator:
         self.backend, self.settle = backend, int(settle)
         if not isinstance(chain_iterations, int) or chain_iterations < 0:
             raise ValueError(f"chain_iterations must be an integer >= 0, got {chain_iterations!r}")
-        if not chain_slides or any(not 0 <= f <= 1 for f in chain_slides):
-            raise ValueError(f"chain_slides must be a non-empty tuple of fractions in [0, 1], got {chain_slides!r}")
+        if any(not 0 <= f <= 1 for f in chain_slides) or not (chain_slides or chain_back_push):
+            raise ValueError(f"chain_slides must be a tuple of fractions in [0, 1], non-empty unless chain_back_push, "
+                             f"got {chain_slides!r}")
         self.chain_iterations, self.chain_slides = chain_iterations, tuple(float(f) for f in chain_slides)
         self.chain_back_push = bool(chain_back_push)
         if not chain_polish_miss > 0:
             raise ValueError(f"chain_polish_miss must be > 0 (math.inf: polish every shot), got {chain_polish_miss!r}")
         self.chain_polish_miss = float(chain_polish_miss)
-        if any(not isinstance(rule, (tuple, list)) or len(rule) != 2 or not (
-                isinstance(rule[0], int) and rule[0] > 0 and isinstance(rule[1], (int, float)) and rule[1] > 0)
-               for rule in chain_give_up):
-            raise ValueError(f"chain_give_up must hold (iteration > 0, miss > 0) pairs, got {chain_give_up!r}")
-        self.chain_give_up = tuple((int(k), float(m)) for k, m in chain_give_up)
+        self.chain_give_up = self._give_up_rule("chain_give_up", chain_give_up)
+        self.chain_quick_give_up = self._give_up_rule("chain_quick_give_up", chain_quick_give_up)
         self.coordinates = HingeCoordinates(env.sim.scene) if env.sim.scene.joint_bodies.numel() else None
 
-    def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False) -> TensorDict:
+    @staticmethod
+    def _give_up_rule(name: str, rule: tuple) -> tuple[tuple[int, float], ...]:
+        if any(not isinstance(pair, (tuple, list)) or len(pair) != 2 or not (
+                isinstance(pair[0], int) and pair[0] > 0 and isinstance(pair[1], (int, float)) and pair[1] > 0)
+               for pair in rule):
+            raise ValueError(f"{name} must hold (iteration > 0, miss > 0) pairs, got {rule!r}")
+        return tuple((int(k), float(m)) for k, m in rule)
+
+    def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False,
+                priority: Priority | None = None) -> TensorDict:
         """Predecessors of ``state (..., N, 6)`` under ``action`` (``(...)`` discrete or ``(..., 4)`` continuous).
 
         Returns a TensorDict with the leading shape: ``prev_state``, ``replayed_state``,
@@ -130,6 +145,13 @@ class ReverseSimulator:
 
         A continuous action fixes the pusher start in the world, and few such steps converge; the
         sampled candidates of the continuous variant go through :meth:`reverse_pushes` instead.
+
+        ``priority`` (hinged scenes; ignored elsewhere): ``priority(start, rows)`` says which chain
+        shots, starting at states ``start (b, N, 6)`` for candidates ``rows`` (indices into the
+        flattened batch), get the full shot (``chain_give_up``); the others stop by
+        ``chain_quick_give_up``. :func:`rtg.search.beam_search` gives the full shot to the
+        candidates whose shot starts closer to its target than their node: those are the
+        predecessors that move a beam on, and they are also the shots that land late.
         """
         flat, lead = self._flat(state)
         if self.env.action_mode == "discrete":
@@ -150,10 +172,10 @@ class ReverseSimulator:
             def replay(prev: torch.Tensor, rows: torch.Tensor) -> dict:
                 replayed, valid = self.env.dynamics.continuous(prev, action[rows, :2], action[rows, 2:])
                 return {"prev_state": prev, "replayed_state": replayed, "push_valid": valid}
-        return self._result(self._solve(problem, flat, body, replay, diagnostics), lead)
+        return self._result(self._solve(problem, flat, body, replay, diagnostics, priority), lead)
 
     def reverse_pushes(self, state: torch.Tensor, body: torch.Tensor, displacement: torch.Tensor,
-                       diagnostics: bool = False) -> TensorDict:
+                       diagnostics: bool = False, priority: Priority | None = None) -> TensorDict:
         """Predecessors of ``state (..., N, 6)`` under object-relative pushes, for a continuous-action env.
 
         Body ``body`` is pushed by ``displacement (..., 2)`` from where the α rule puts the pusher
@@ -170,7 +192,7 @@ class ReverseSimulator:
             body: ``(...)`` pushed bodies, integers in ``1..N-1`` (body 0 is the pusher).
             displacement: ``(..., 2)`` pusher displacements, nonzero, each coordinate within
                 ``±env.push_stride``.
-            diagnostics: as in :meth:`reverse`.
+            diagnostics, priority: as in :meth:`reverse`.
 
         Example:
             >>> import torch, rtg
@@ -206,7 +228,7 @@ class ReverseSimulator:
             replayed, valid = self.env.dynamics.continuous(prev, stored[:, :2], stored[:, 2:])
             return {"prev_state": prev, "replayed_state": replayed, "push_valid": valid & inside, "action": action}
 
-        return self._result(self._solve(problem, flat, body, replay, diagnostics), lead)
+        return self._result(self._solve(problem, flat, body, replay, diagnostics, priority), lead)
 
     def _flat(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Size]:
         state = torch.as_tensor(state).to(torch.float64)
@@ -216,7 +238,7 @@ class ReverseSimulator:
         return state.reshape(-1, n, 6), state.shape[:-2]
 
     def _solve(self, problem: PushTrajectory, flat: torch.Tensor, body: torch.Tensor | None, replay: Replay,
-               diagnostics: bool) -> dict:
+               diagnostics: bool, priority: Priority | None = None) -> dict:
         """The SQP from the initial guess, and the forward replay of the predecessor it gives.
 
         Where the SQP does not converge, its last iterate is no better a start than the initial guess
@@ -225,7 +247,7 @@ class ReverseSimulator:
         and the predecessor is the one whose replay lands closer (a valid push at an admissible
         state first). Returns the outputs of :meth:`reverse`, ``gap`` included.
         """
-        v0, plausible, polish = self._initial_guess(problem, flat, body)
+        v0, plausible, polish = self._initial_guess(problem, flat, body, priority)
         gradient = self.objective_gradient(problem)
         staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, gradient,
                                problem.pinned, problem.rows)
@@ -311,7 +333,8 @@ class ReverseSimulator:
         return problem._control(p[:, :-1].reshape(B * h, N, 3), q[:, :-1].reshape(B * h, 2), frac,
                                 problem.displacement.repeat_interleave(h, 0)).reshape(B, h, 3)
 
-    def _initial_guess(self, problem: PushTrajectory, end: torch.Tensor, body: torch.Tensor | None):
+    def _initial_guess(self, problem: PushTrajectory, end: torch.Tensor, body: torch.Tensor | None,
+                       priority: Priority | None = None):
         """A collision-free straight push ending at ``end``, whether one was found, and which
         candidates the SQP should start from it (all found ones, except hinged scenes' shots that
         missed by more than ``chain_polish_miss``).
@@ -353,7 +376,7 @@ class ReverseSimulator:
         v = problem.pack(poses, q)
         plausible = problem.valid(v, torch.arange(B))
         if self.coordinates is not None and self.chain_iterations:
-            shot, landed, miss = self._shot_chains(problem, end, pushed)
+            shot, landed, miss = self._shot_chains(problem, end, pushed, priority)
             v[landed] = shot[landed]
             return v, plausible | landed, landed & (miss <= self.chain_polish_miss)
         if self.settle:
@@ -362,8 +385,8 @@ class ReverseSimulator:
             plausible |= better
         return v, plausible, plausible
 
-    def _shot_chains(self, problem: PushTrajectory, end: torch.Tensor, pushed: torch.Tensor
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _shot_chains(self, problem: PushTrajectory, end: torch.Tensor, pushed: torch.Tensor,
+                     priority: Priority | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The guess for scenes with hinges: the push shot from a closed chain (:mod:`rtg.reverse.shooting`).
 
         The pushed bodies (with their chains) start slid back along the push by each fraction of
@@ -385,6 +408,9 @@ class ReverseSimulator:
             resting[..., 3:] = 0.0
             start = pusher_start(self.sim, resting, problem.body, -problem.direction)
             starts.append(drive_pusher(self.sim, resting, start, -problem.displacement, h).state[..., :3])
+        if not starts:
+            raise ValueError("chain_slides=() leaves no start for pushes given by their pusher start (continuous "
+                             "actions in reverse()): the back-push start needs the pushed body")
         K, poses = len(starts), torch.cat(starts)
         candidate = torch.arange(B).repeat(K)
         template = end[:, :, :3].repeat(K, 1, 1)
@@ -406,8 +432,12 @@ class ReverseSimulator:
             d_end = problem.push_sensitivity(problem.pack(traj, start), candidate[rows])[:, 3:]  # (b, 3(N-1), 3(N-1))
             return (d_end @ self.coordinates.object_jacobian(z, template[rows])).unflatten(1, (n - 1, 3))
 
+        give_up = self.chain_give_up
+        if priority is not None:
+            full = priority(torch.cat([poses, torch.zeros_like(poses)], -1), candidate)
+            give_up = self._either_rule(full, self.chain_give_up, self.chain_quick_give_up)
         shot = shoot(forward, self.coordinates.reduce(poses), end[:, :, :3].repeat(K, 1, 1), self.chain_iterations,
-                     jacobian=jacobian, give_up=self.chain_give_up)
+                     jacobian=jacobian, give_up=give_up)
         best = shot.miss.reshape(K, B).argmin(0) * B + torch.arange(B)
         traj, start = shot.trajectory[best], shot.start[best]
         miss = end[:, 1:, :3] - traj[:, -1, 1:]
@@ -415,6 +445,16 @@ class ReverseSimulator:
         traj[:, :, 1:] += (torch.arange(h + 1, dtype=end.dtype) / h)[None, :, None, None] * miss[:, None]
         v = problem.pack(traj, start)
         return v, torch.isfinite(shot.miss[best]) & problem.valid(v, torch.arange(B)), shot.miss[best]
+
+    @staticmethod
+    def _either_rule(first: torch.Tensor, rule: tuple, other: tuple) -> tuple[tuple[int, torch.Tensor], ...]:
+        """One give-up rule with per-row thresholds: ``rule``'s where ``first``, ``other``'s elsewhere
+        (an iteration that a rule does not name has no threshold in it)."""
+        def threshold(pairs: tuple, iteration: int) -> torch.Tensor:
+            return torch.tensor(dict(pairs).get(iteration, torch.inf), dtype=torch.float64)
+
+        iterations = sorted({k for k, _ in rule} | {k for k, _ in other})
+        return tuple((k, torch.where(first, threshold(rule, k), threshold(other, k))) for k in iterations)
 
     def _settled(self, problem: PushTrajectory, end: torch.Tensor, poses: torch.Tensor, pushed: torch.Tensor
                  ) -> tuple[torch.Tensor, torch.Tensor]:

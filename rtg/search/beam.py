@@ -149,6 +149,17 @@ def _distinct(states: torch.Tensor, order: torch.Tensor, count: int, tolerance: 
     return order[taken]
 
 
+def _closer_start(nodes: torch.Tensor, targets: torch.Tensor):
+    """The reverse simulator's ``priority`` for candidates of ``nodes`` searched towards ``targets``:
+    shots whose start ranks closer to the target than the candidate's node."""
+    here = rank(nodes, targets)
+
+    def priority(start: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        return rank(start, targets[rows]) < here[rows]
+
+    return priority
+
+
 def beam_search(
     env: PushEnv,
     goal_states: torch.Tensor,
@@ -165,6 +176,7 @@ def beam_search(
     candidates: int = 48,
     generator: torch.Generator | None = None,
     require_converged: bool = True,
+    focus_shots: bool = True,
 ) -> TensorDict | tuple[TensorDict, SearchStats]:
     """Algorithm 1 for the pairs ``(goal_states[p], target_states[p])``, all pairs at once.
 
@@ -180,7 +192,12 @@ def beam_search(
         patience: a pair stops after this many stale depths in a row (>= 1; 1 is Algorithm 1).
         gap_tolerance: a candidate is a node (expanded further) only if it converged and its
             replay lands within this mean object-centre distance of its successor.
-        reverse: the reverse simulator (default ``ReverseSimulator(env)``).
+        reverse: the reverse simulator (default ``ReverseSimulator(env, chain_slides=())``: in
+            hinged scenes the chain shot starts only from the back push, not also from two
+            slid-back chains. Measured on 16 held-out ArtManip goal states with targets
+            (``bench/chain_shot.py``, one thread): 41 of the 46 rank-improving genuine
+            predecessors at 28 % of the time; on 96 forward pushes from p(s0) it recovers fewer,
+            53 within the gap tolerance against 80, at 48 % of the time).
         max_candidates: candidates per reverse call (bounds memory; results agree to round-off).
         return_stats: also return a :class:`SearchStats`.
         progress: optional callable ``progress(transitions_added)`` called after each reverse call.
@@ -191,6 +208,15 @@ def beam_search(
             goal holds just as well, and where the solver stalls short of its tolerance the
             replay still finds predecessors. Only predecessors that are admissible states
             (``env.task.admissible``: no overlap, closed hinges) are stored at all.
+        focus_shots: in hinged scenes, the reverse simulator's full chain shot goes only to the
+            candidates whose shot starts closer to the pair's target than their node (the
+            ``priority`` of :meth:`~rtg.reverse.ReverseSimulator.reverse`); the others stop early
+            (``chain_quick_give_up``). Measured on the goal states of 8 ArtManip pairs: 39 of the
+            41 genuine predecessors that improve on their node's rank start so, against 41 % of all
+            candidates, and they are the shots that land late (a median 12 LM iterations, 6 for the
+            other genuine ones). On 16 held-out goal states with targets (``bench/chain_shot.py``):
+            1.04 instead of 1.46 s per expansion, 41 rank-improving genuine predecessors with and
+            without, 56 genuine instead of 59.
 
     Returns:
         The transitions (see :func:`transitions`) plus ``depth`` (reverse steps from the goal,
@@ -224,7 +250,7 @@ def beam_search(
                          f"{tuple(goal_states.shape)} and {tuple(target_states.shape)}")
     if not env.task.reward(goal_states).all():
         raise ValueError("goal_states must all have reward 1 (env.task.reward)")
-    reverse = reverse or ReverseSimulator(env)
+    reverse = reverse or ReverseSimulator(env, chain_slides=())
     stats = SearchStats()
     t_start = time.perf_counter()
     pairs = goal_states.shape[0]
@@ -252,11 +278,12 @@ def beam_search(
         result = []
         for lo in range(0, states.shape[0], max_candidates):
             chunk = slice(lo, lo + max_candidates)
+            priority = _closer_start(states[chunk], target_states[pair[chunk]]) if focus_shots else None
             t0 = time.perf_counter()
             if continuous:
-                r = reverse.reverse_pushes(states[chunk], body[chunk], displacement[chunk])
+                r = reverse.reverse_pushes(states[chunk], body[chunk], displacement[chunk], priority=priority)
             else:
-                r = reverse.reverse(states[chunk], action[chunk])
+                r = reverse.reverse(states[chunk], action[chunk], priority=priority)
             stats.reverse_s += time.perf_counter() - t0
             result.append(r.exclude("controls"))
             if progress is not None:

@@ -25,20 +25,22 @@ from rtg.search.dataset import finished_shards, load_dataset, read_metadata, wri
 
 __all__ = ["branching", "generate_dataset", "summary_table"]
 
-OLDER_DEFAULTS = {"action_mode": "discrete", "require_converged": True}  # of datasets written before these settings
+# of datasets written before these settings
+OLDER_DEFAULTS = {"action_mode": "discrete", "require_converged": True, "focus_shots": False}
 
 
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 8,
                      depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = GAP_TOLERANCE, pairs: int = 8,
                      seed: int = 0, progress: bool = True, patience: int = 1, action_mode: str = "discrete",
-                     candidates: int = 48, require_converged: bool = False, workers: int = 1) -> dict:
+                     candidates: int = 48, require_converged: bool = False, workers: int = 1,
+                     focus_shots: bool = True) -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
 
     Args:
         out: dataset directory.
         task: one of ``rtg.TASKS``.
         transitions: stop once the dataset holds at least this many (>= 1).
-        breadth, depth, min_improvement, gap_tolerance, patience, require_converged:
+        breadth, depth, min_improvement, gap_tolerance, patience, require_converged, focus_shots:
             :func:`rtg.search.beam_search` settings (the beam ablation of the paper's Figure 9 varies breadth and depth).
             Two defaults differ from ``beam_search``'s (Algorithm 1 with certified predecessors):
             breadth 8, and ``require_converged=False``, so that a candidate whose replay lands
@@ -76,7 +78,7 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     out = Path(out)
     config = {"task": task, "breadth": breadth, "depth": depth, "min_improvement": min_improvement,
               "gap_tolerance": gap_tolerance, "patience": patience, "pairs": pairs, "seed": seed,
-              "action_mode": action_mode, "require_converged": require_converged}
+              "action_mode": action_mode, "require_converged": require_converged, "focus_shots": focus_shots}
     if action_mode == "continuous":
         config["candidates"] = candidates
     if (out / "metadata.json").exists():
@@ -94,7 +96,8 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     bar = tqdm(total=transitions, initial=min(total, transitions), unit="tr", dynamic_ncols=True, mininterval=2.0,
                disable=not progress)
     search = {"breadth": breadth, "depth": depth, "min_improvement": min_improvement, "gap_tolerance": gap_tolerance,
-              "patience": patience, "candidates": candidates, "require_converged": require_converged}
+              "patience": patience, "candidates": candidates, "require_converged": require_converged,
+              "focus_shots": focus_shots}
     job = (str(out), task, action_mode, seed, pairs, search)
     todo = (r for r in itertools.count() if r not in rounds)  # in order, filling any round an interruption left out
 

@@ -63,8 +63,10 @@ def test_shoot_solves_a_smooth_nonlinear_map_to_its_root(exact):
     assert (shot.z - root).abs().max() < 1e-6
 
 
-def test_shoot_gives_up_on_a_candidate_still_far_off_and_leaves_the_others_alone():
-    # the end poses are the coordinates themselves, except candidate 1's root x, which stays at 2
+@pytest.mark.parametrize("threshold", [1.0, torch.tensor([torch.inf, 1.0], dtype=f64)])
+def test_shoot_gives_up_on_a_candidate_still_far_off_and_leaves_the_others_alone(threshold):
+    # the end poses are the coordinates themselves, except candidate 1's root x, which stays at 2;
+    # the threshold is one number for both, or one per candidate
     coords = HingeCoordinates(hinged_chain(2))
     template = torch.zeros(2, 3, 3, dtype=f64)
 
@@ -84,7 +86,7 @@ def test_shoot_gives_up_on_a_candidate_still_far_off_and_leaves_the_others_alone
         return shot, evaluated, torch.stack(history)
 
     plain, plain_evaluations, _ = run(())
-    shot, evaluations, history = run(((3, 1.0),))
+    shot, evaluations, history = run(((3, threshold),))
     assert shot.miss[0] < 1e-9 and torch.equal(shot.z[0], plain.z[0])  # the landing candidate is untouched
     assert (history[3:, 1] == history[2, 1]).all() and history[2, 1] > 1.0  # candidate 1 stopped after 3 iterations
     assert evaluations[1] < plain_evaluations[1]
@@ -122,6 +124,29 @@ def test_chain_pushes_are_recovered_from_the_initial_guess():
     assert all(STATUS[i] in ("converged", "infeasible", "iteration_cap", "saddle", "shot_missed") for i in out["status"].tolist())
 
 
+def test_priority_gives_the_full_shot_to_the_candidates_it_names_and_the_quick_rule_to_the_others():
+    env, _, s1, _, _, _ = chain_pushes(count=6)
+    action = torch.randint(env.num_actions, (6,), generator=torch.Generator().manual_seed(4))
+    quick = ((1, 1e-9),)  # the quick rule stops every shot that has not landed after one iteration
+    rs = ReverseSimulator(env, chain_slides=(), chain_quick_give_up=quick)  # one shot per candidate, as the search
+    seen = []
+
+    def chosen(start, rows):
+        seen.append((start.shape, rows.clone()))
+        return rows % 2 == 0
+
+    mixed = rs.reverse(s1, action, priority=chosen)
+    assert seen[0][0] == (6, env.sim.num_bodies, 6) and torch.equal(seen[0][1], torch.arange(6))
+    full = rs.reverse(s1, action)  # no priority: every candidate gets the full shot
+    everyone = rs.reverse(s1, action, priority=lambda start, rows: torch.ones(len(rows), dtype=torch.bool))
+    assert torch.equal(everyone["prev_state"], full["prev_state"])
+    quick_only = ReverseSimulator(env, chain_slides=(), chain_give_up=quick).reverse(s1, action)
+    for rows, reference in ((slice(0, None, 2), full), (slice(1, None, 2), quick_only)):
+        assert torch.allclose(mixed["prev_state"][rows], reference["prev_state"][rows], atol=1e-9)
+        assert torch.equal(mixed["status"][rows], reference["status"][rows])
+    assert not torch.equal(full["prev_state"], quick_only["prev_state"])  # the rules differ on these pushes
+
+
 def test_the_coordinates_jacobian_matches_autograd():
     coords = HingeCoordinates(hinged_chain(4))
     z = torch.randn(3, coords.size, generator=torch.Generator().manual_seed(2), dtype=f64)
@@ -134,6 +159,9 @@ def test_the_coordinates_jacobian_matches_autograd():
 @pytest.mark.parametrize("kwargs, name", [({"chain_give_up": ((0, 1.0),)}, "chain_give_up"),
                                           ({"chain_give_up": (5,)}, "chain_give_up"),
                                           ({"chain_give_up": ((5, -1.0),)}, "chain_give_up"),
+                                          ({"chain_quick_give_up": ((1, 0.0),)}, "chain_quick_give_up"),
+                                          ({"chain_slides": (), "chain_back_push": False}, "chain_slides"),
+                                          ({"chain_slides": (1.5,)}, "chain_slides"),
                                           ({"chain_polish_miss": 0.0}, "chain_polish_miss")])
 def test_the_reverse_simulator_names_a_bad_chain_setting(kwargs, name):
     with pytest.raises(ValueError, match=name):
