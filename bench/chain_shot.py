@@ -10,7 +10,7 @@ others; ``beam_search(focus_shots=True)``). Reported per setting: seconds per 48
 expansion, candidates that replay within the gap tolerance from a valid push at an admissible
 state, those of them whose predecessor ranks closer to the target than the goal state
 (*improving*: the ones that move a beam on), converged candidates, and within-tolerance and
-improving candidates per second. The default goal states (32–47) are not the ones (0–15) the rules were read off.
+improving candidates per second. Everything runs on one thread, as in a dataset worker. The default goal states (32–47) are not the ones (0–15) the rules were read off.
 
 Usage:
     python bench/chain_shot.py [--first 32] [--batches 2] [--json PATH]
@@ -26,6 +26,7 @@ import platform
 import time
 from pathlib import Path
 
+import numba
 import torch
 
 import rtg
@@ -51,6 +52,8 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=2, help="calls of 8 goal states each")
     parser.add_argument("--json", type=Path, default=Path(__file__).parent / "results" / "chain_shot.json")
     args = parser.parse_args()
+    torch.set_num_threads(1)  # one thread, as each worker of recipes/generate.py --workers 2
+    numba.set_num_threads(1)
     env = rtg.make_env("artmanip", num_envs=1, seed=0)
     warm = env.task.sample_goal_states(1, torch.Generator().manual_seed(10_000))
     ReverseSimulator(env).reverse(warm.expand(48, -1, -1).clone(), torch.arange(48))  # numba kernels load
