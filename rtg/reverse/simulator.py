@@ -65,8 +65,8 @@ class ReverseSimulator:
             the given state back (the same body, the opposite direction) leaves the chain. The
             back push alone (``chain_slides=()``, what :func:`rtg.search.beam_search` uses) takes
             48 % of the time on 96 ArtManip forward pushes from p(s0) and recovers 53 of them
-            within the gap tolerance, against 80 (23 converged against 54). Only shots that miss by at most
-            ``chain_polish_miss`` go on to the SQP (status ``"shot_missed"`` otherwise): measured on
+            within the gap tolerance, against 80 (23 converged against 54). Only shots that miss
+            by at most ``chain_polish_miss`` go on to the SQP (status ``"shot_missed"`` otherwise): measured on
             8 ArtManip goal states, every converged SQP started from a shot that missed by < 1e-5,
             and 84 % of the SQP's iterations went to shots whose own replay landed > 0.05 away, from
             which none converged.

@@ -196,8 +196,9 @@ def beam_search(
             hinged scenes the chain shot starts only from the back push, not also from two
             slid-back chains. Measured on 16 held-out ArtManip goal states with targets
             (``bench/chain_shot.py``, one thread): 41 of the 46 rank-improving genuine
-            predecessors at 41 % of the time (27 % with ``focus_shots``); on 96 forward pushes from p(s0) it recovers fewer,
-            53 within the gap tolerance against 80, at 48 % of the time).
+            predecessors at 41 % of the time (27 % with ``focus_shots``); on 96 forward pushes
+            from p(s0) it recovers fewer, 53 within the gap tolerance against 80, at 48 % of the
+            time).
         max_candidates: candidates per reverse call (bounds memory; results agree to round-off).
         return_stats: also return a :class:`SearchStats`.
         progress: optional callable ``progress(transitions_added)`` called after each reverse call.

@@ -25,8 +25,7 @@ from rtg.search.dataset import finished_shards, load_dataset, read_metadata, wri
 
 __all__ = ["branching", "generate_dataset", "summary_table"]
 
-# of datasets written before these settings
-OLDER_DEFAULTS = {"action_mode": "discrete", "require_converged": True, "focus_shots": False}
+OLDER_DEFAULTS = {"action_mode": "discrete", "require_converged": True}  # of datasets written before these settings
 
 
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 8,
@@ -78,12 +77,16 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     out = Path(out)
     config = {"task": task, "breadth": breadth, "depth": depth, "min_improvement": min_improvement,
               "gap_tolerance": gap_tolerance, "patience": patience, "pairs": pairs, "seed": seed,
-              "action_mode": action_mode, "require_converged": require_converged, "focus_shots": focus_shots}
+              "action_mode": action_mode, "require_converged": require_converged}
     if action_mode == "continuous":
         config["candidates"] = candidates
+    hinged = bool(_env(task, seed, action_mode).sim.scene.joint_bodies.numel())
+    if hinged:  # focus_shots acts on the chain shot only
+        config["focus_shots"] = focus_shots
     if (out / "metadata.json").exists():
         meta = read_metadata(out, task)
-        if OLDER_DEFAULTS | meta["config"] != config:
+        older = OLDER_DEFAULTS | ({"focus_shots": False} if hinged else {})  # hinged datasets from before the focus
+        if older | meta["config"] != config:
             raise ValueError(f"{out} was generated with other settings {meta['config']}, not {config}")
     else:
         meta = {"task": task, "rtg_version": rtg.__version__, "config": config, "rounds": []}

@@ -191,6 +191,15 @@ def test_resuming_gives_the_uninterrupted_dataset_and_wrong_task_is_refused(tmp_
         load_dataset(tmp_path / "whole")
     with pytest.raises(ValueError, match="other settings"):
         generate_dataset(tmp_path / "part", transitions=100, **{**opts, "breadth": 2})
+    assert "focus_shots" not in whole["config"]  # it acts on the chain shot only: no hinges, no setting
+
+
+def test_a_hinged_dataset_records_whether_its_shots_were_focused_and_refuses_the_other_setting(tmp_path):
+    opts = dict(task="artmanip", transitions=1, breadth=1, depth=1, pairs=1, seed=3, progress=False)
+    meta = generate_dataset(tmp_path / "chain", **opts)
+    assert meta["config"]["focus_shots"] is True and meta["transitions"] > 0
+    with pytest.raises(ValueError, match="other settings"):
+        generate_dataset(tmp_path / "chain", **{**opts, "focus_shots": False})
 
 
 def test_rounds_searched_in_worker_processes_are_the_rounds_of_one_worker_and_gaps_are_filled(tmp_path):
