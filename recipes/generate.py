@@ -13,8 +13,8 @@ extends it). Writes under ``--out``: ``metadata.json`` (config, counts, statisti
 searches two rounds at once, one single-threaded process each (what a 2-core machine does best).
 ArtManip's chain shots are focused on the candidates that start closer to the target
 (``--focus-shots``, the default), which leaves fewer genuine predecessors per node; with
-``--workers 2 --pairs 2 --patience 2`` the paper's 89,905 transitions took 16:47 here, closing a
-median 62 % of the distance to the targets (45 % with patience 1).
+``--workers 2 --pairs 2 --patience 2`` the paper's 89,905 transitions took 13:53 here, closing a
+median 57 % of the distance to the targets.
 """
 
 from __future__ import annotations

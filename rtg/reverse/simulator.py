@@ -93,7 +93,7 @@ class ReverseSimulator:
                  chain_slides: tuple[float, ...] = (1.0, 0.6), chain_back_push: bool = True,
                  chain_polish_miss: float = 1e-3,
                  chain_give_up: tuple[tuple[int, float], ...] = ((5, 1.5), (10, 1.0), (20, 0.5)),
-                 chain_quick_give_up: tuple[tuple[int, float], ...] = ((2, 1.0), (5, 0.5), (10, 0.2))):
+                 chain_quick_give_up: tuple[tuple[int, float], ...] = ((1, 1.0), (3, 0.5), (6, 0.1))):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":

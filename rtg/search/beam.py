@@ -196,7 +196,7 @@ def beam_search(
             hinged scenes the chain shot starts only from the back push, not also from two
             slid-back chains. Measured on 16 held-out ArtManip goal states with targets
             (``bench/chain_shot.py``, one thread): 41 of the 46 rank-improving genuine
-            predecessors at 41 % of the time (27 % with ``focus_shots``); on 96 forward pushes
+            predecessors at 40 % of the time (26 % with ``focus_shots``); on 96 forward pushes
             from p(s0) it recovers fewer, 53 within the gap tolerance against 80, at 48 % of the
             time).
         max_candidates: candidates per reverse call (bounds memory; results agree to round-off).
@@ -216,8 +216,8 @@ def beam_search(
             41 genuine predecessors that improve on their node's rank start so, against 41 % of all
             candidates, and they are the shots that land late (a median 12 LM iterations, 6 for the
             other genuine ones). On 16 held-out goal states with targets (``bench/chain_shot.py``):
-            1.10 instead of 1.67 s per expansion, 41 rank-improving genuine predecessors with and
-            without, 56 genuine instead of 59.
+            1.00 instead of 1.54 s per expansion, 41 rank-improving genuine predecessors with and
+            without, 51 genuine instead of 59.
 
     Returns:
         The transitions (see :func:`transitions`) plus ``depth`` (reverse steps from the goal,
