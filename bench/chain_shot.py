@@ -10,7 +10,8 @@ others; ``beam_search(focus_shots=True)``). Reported per setting: seconds per 48
 expansion, candidates that replay within the gap tolerance from a valid push at an admissible
 state, those of them whose predecessor ranks closer to the target than the goal state
 (*improving*: the ones that move a beam on), converged candidates, and within-tolerance and
-improving candidates per second. Everything runs on one thread, as in a dataset worker. The default goal states (32–47) are not the ones (0–15) the rules were read off.
+improving candidates per second. Everything runs on one thread, as in a dataset worker. The
+default goal states (32–47) are not the ones (0–15) the rules were read off.
 
 Usage:
     python bench/chain_shot.py [--first 32] [--batches 2] [--json PATH]
@@ -21,6 +22,7 @@ Writes bench/results/chain_shot.json next to this file.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import platform
 import time
@@ -36,11 +38,12 @@ from rtg.search import GAP_TOLERANCE, rank
 from reverse import within_tolerance  # bench/reverse.py, beside this file
 
 BACK = {"chain_slides": ()}  # the back-push start alone: beam_search's reverse simulator
+QUICK = inspect.signature(ReverseSimulator).parameters["chain_quick_give_up"].default
 SETTINGS = {  # name: (ReverseSimulator settings, focus)
     "search: back, focus": (BACK, True),
     "back": (BACK, False),
     "back, no give-up, focus": ({**BACK, "chain_give_up": ()}, True),
-    "back, quick rule": ({**BACK, "chain_give_up": ReverseSimulator(rtg.make_env("artmanip")).chain_quick_give_up}, False),
+    "back, quick rule": ({**BACK, "chain_give_up": QUICK}, False),
     "default: 3 starts": ({}, False),
     "3 starts, no give-up": ({"chain_give_up": ()}, False),
 }
@@ -62,7 +65,8 @@ def main() -> None:
     for batch in range(args.batches):
         seeds = range(args.first + 8 * batch, args.first + 8 * (batch + 1))
         goal = torch.cat([env.task.sample_goal_states(1, torch.Generator().manual_seed(g)) for g in seeds])
-        target = torch.cat([env.task.sample_initial_states(1, torch.Generator().manual_seed(g + 100_000)) for g in seeds])
+        target = torch.cat([env.task.sample_initial_states(1, torch.Generator().manual_seed(g + 100_000))
+                            for g in seeds])
         states, actions = goal.repeat_interleave(48, 0), torch.arange(48).repeat(len(seeds))
         aims = target.repeat_interleave(48, 0)
         here = rank(states, aims)
@@ -82,7 +86,8 @@ def main() -> None:
             total["improving"] += int(improving.sum())
             total["converged"] += int(out["converged"].sum())
             print(f"goals {seeds.start}-{seeds.stop - 1}  {name:>24}  {wall:5.2f} s / 48  ≤ {GAP_TOLERANCE}: "
-                  f"{int(ok.sum()):>3} (improving {int(improving.sum()):>2})  converged {int(out['converged'].sum()):>3}",
+                  f"{int(ok.sum()):>3} (improving {int(improving.sum()):>2})  "
+                  f"converged {int(out['converged'].sum()):>3}",
                   flush=True)
     candidates = 48 * 8 * args.batches
     print(f"\n{'setting':>24} {'s / 48':>7} {'≤ 0.02':>7} {'improving':>10} {'conv':>5} {'≤ 0.02 / s':>11}"

@@ -66,16 +66,16 @@ class ReverseSimulator:
             back push alone (``chain_slides=()``, what :func:`rtg.search.beam_search` uses) takes
             48 % of the time on 96 ArtManip forward pushes from p(s0) and recovers 53 of them
             within the gap tolerance, against 80 (23 converged against 54). Only shots that miss
-            by at most ``chain_polish_miss`` go on to the SQP (status ``"shot_missed"`` otherwise): measured on
-            8 ArtManip goal states, every converged SQP started from a shot that missed by < 1e-5,
+            by at most ``chain_polish_miss`` go on to the SQP (status ``"shot_missed"``
+            otherwise): measured on 8 ArtManip goal states, every converged SQP started from a shot that missed by < 1e-5,
             and 84 % of the SQP's iterations went to shots whose own replay landed > 0.05 away, from
             which none converged.
             ``chain_give_up``: ``(iteration, miss)`` pairs; a shot still missing by more than
             ``miss`` after ``iteration`` LM iterations stops there. Measured on 16 held-out
-            ArtManip goal states (768 candidates, ``bench/chain_give_up.py``): the default takes
-            2.05 instead of 4.88 s per 48-candidate expansion, and 70 instead of 83 candidates
-            replay within the gap tolerance (``((10, 1.0), (20, 0.5))``: 2.66 s and 75; ``()``:
-            every shot runs until it lands or stalls). ``chain_quick_give_up``: the rule for the
+            ArtManip goal states (768 candidates, one thread, ``bench/chain_shot.py``): the
+            default takes 3.81 instead of 9.09 s per 48-candidate expansion, and 70 instead of 83
+            candidates replay within the gap tolerance (``()``: every shot runs until it lands
+            or stalls). ``chain_quick_give_up``: the rule for the
             shots that a call's ``priority`` leaves out (see :meth:`reverse`).
 
     Example:
