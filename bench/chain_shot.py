@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import inspect
 import json
-import platform
 import time
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import torch
 import rtg
 from rtg.reverse import ReverseSimulator
 from rtg.search import GAP_TOLERANCE, rank
+from rtg.machine import machine_info
 
 from reverse import within_tolerance  # bench/reverse.py, beside this file
 
@@ -98,7 +98,7 @@ def main() -> None:
         print(f"{name:>24} {t['s_per_expansion']:>7.2f} {t['within_tolerance']:>7} {t['improving']:>10} "
               f"{t['converged']:>5} {t['within_tolerance_per_s']:>11.2f} {t['improving_per_s']:>14.2f}")
     report = {"command": f"python bench/chain_shot.py --first {args.first} --batches {args.batches}",
-              "machine": platform.processor() or platform.machine(), "candidates": candidates, "settings": totals}
+              "machine": machine_info(), "candidates": candidates, "settings": totals}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(report, indent=2))
     print(f"wrote {args.json}")

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ import torch
 import rtg
 from rtg.envs import decode_discrete
 from rtg.sim import push
+from rtg.machine import machine_info
 
 
 def measure(task: str, envs: int, repeats: int) -> dict:
@@ -69,7 +69,7 @@ def main() -> None:
     out = Path(__file__).parent / "results" / "env_step.json"
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"command": f"python bench/env_step.py --envs {args.envs} --repeats {args.repeats}",
-                               "machine": platform.processor() or platform.machine(), "results": rows}, indent=2))
+                               "machine": machine_info(), "results": rows}, indent=2))
     print(f"wrote {out}")
 
 

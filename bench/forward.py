@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -32,6 +31,7 @@ import torch
 
 import rtg
 from rtg.sim import NewtonOptions, Simulator, mixed_scene, push, pusher_start, random_placements
+from rtg.machine import machine_info
 
 
 def random_actions(n: int, n_objects: int, gen: torch.Generator):
@@ -125,7 +125,7 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"command": "python bench/forward.py " + " ".join(
                 f"--{k} {' '.join(map(str, v)) if isinstance(v, list) else v}" for k, v in vars(args).items() if k != "out"),
-            "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+            "machine": machine_info(),
             "substeps": args.substeps, "stride": 2.0, "scene": "mixed_scene (pusher + 6 objects)"}
     args.out.write_text(json.dumps({"meta": meta, "rows": rows, "hinges": hinged}, indent=2))
     print(f"wrote {args.out}")

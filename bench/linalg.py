@@ -23,6 +23,7 @@ import scipy.linalg
 import torch
 
 from rtg.linalg import block_tridiag_matmul, block_tridiag_solve
+from rtg.machine import machine_info
 
 
 def system(batch: int, n: int, b: int, gen: torch.Generator):
@@ -109,7 +110,7 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"command": f"python bench/linalg.py --horizons {' '.join(map(str, args.horizons))} --batch {args.batch} "
                        f"--block {args.block} --repeats {args.repeats}",
-            "torch": torch.__version__, "threads": torch.get_num_threads(), "dtype": "float64"}
+            "machine": machine_info(), "dtype": "float64"}
     args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2))
     print(f"wrote {args.out}")
 

@@ -33,6 +33,7 @@ import torch
 
 import rtg
 from rtg.sim.scenes import PARKED
+from rtg.machine import machine_info
 
 
 def end_angles(env, body: int, start_angles: torch.Tensor, *, angle: float) -> torch.Tensor:
@@ -132,7 +133,7 @@ def main() -> None:
     out.write_text(json.dumps({
         "command": f"python bench/push_reachability.py --task {args.task} --angles {args.angles} "
                    f"--directions {args.directions} --jump {args.jump}",
-        "wall_s": time.perf_counter() - t0, "results": rows}, indent=2))
+        "machine": machine_info(), "wall_s": time.perf_counter() - t0, "results": rows}, indent=2))
     print(f"wrote {out}")
 
 

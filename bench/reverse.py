@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -45,6 +44,7 @@ import rtg
 from rtg.envs import decode_discrete
 from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
 from rtg.search import GAP_TOLERANCE, sample_pushes
+from rtg.machine import machine_info
 
 CANDIDATES = 48  # per expansion in continuous mode, as in the discrete one
 
@@ -171,7 +171,7 @@ def main() -> None:
                   f"{r['replayed_within_tolerance']:>6}", flush=True)
     command = (f"python bench/reverse.py --tasks {' '.join(args.tasks)} --goals {args.goals} --batch {args.batch} "
                f"--max-iterations {args.max_iterations} --action-mode {args.action_mode}")
-    report = {"command": command, "machine": platform.processor() or platform.machine(), "results": rows}
+    report = {"command": command, "machine": machine_info(), "results": rows}
     name = "reverse.json" if args.action_mode == "discrete" else "reverse_continuous.json"
     if args.action_mode == "discrete":
         report["slsqp_peer"] = peer = slsqp_peer()

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import json
-import platform
 from pathlib import Path
+
+from rtg.machine import machine_info
 
 
 def write_task_rows(name: str, rows: list[dict], command: str, **extra) -> Path:
@@ -14,7 +15,7 @@ def write_task_rows(name: str, rows: list[dict], command: str, **extra) -> Path:
     tasks = {r["task"] for r in rows}
     kept = json.loads(out.read_text())["results"] if out.exists() else []
     rows = [r for r in kept if r["task"] not in tasks] + rows
-    out.write_text(json.dumps({"command": command, "machine": platform.processor() or platform.machine(), **extra,
+    out.write_text(json.dumps({"command": command, "machine": machine_info(), **extra,
                                "results": rows}, indent=2))
     print(f"wrote {out}")
     return out

@@ -4,7 +4,8 @@ What one iteration of ``recipes/train.py``'s inner loop costs apart from simulat
 :class:`rtg.data.MixedReplayBuffer` (two prioritized sides, 50 / 50), one Double DQN gradient step
 (the paper's TD loss or ``--value-transform log``) and the priority write-back, for the paper's MLP
 ``[512, 512, 128]`` and the object network (``--network objects``), in float32 and with bfloat16 hidden
-layers (``--precision bfloat16``). Both buffers hold random-policy
+layers (``--precision bfloat16``), and which of the two ``--precision auto`` picks on this machine
+(:func:`rtg.machine.choose_precision`; bf16 is fast only with native bf16 units). Both buffers hold random-policy
 Gathering transitions (the cost does not depend on what they hold). All configurations are timed
 interleaved, round by round, so that load drifts hit them alike; medians are reported.
 
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -29,6 +29,7 @@ from tensordict import TensorDict
 import rtg
 from rtg.algos import make_dqn
 from rtg.data import MixedReplayBuffer, prioritized_buffer
+from rtg.machine import choose_precision, machine_info
 
 KEYS = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
         ("next", "terminated")]
@@ -75,6 +76,7 @@ def main() -> None:
                 for part, dt in zip(("sample", "gradient", "priority"), (t1 - t0, t2 - t1, t3 - t2)):
                     times[key][part].append(1e3 * dt)
 
+    auto, reason = choose_precision("auto")
     rows = []
     print(f"{'network':>8} {'loss':>5} {'precision':>9} {'sample ms':>10} {'grad ms':>8} {'prio ms':>8} "
           f"{'total ms':>9} {'× mlp f32':>9}")
@@ -90,10 +92,10 @@ def main() -> None:
         print(f"{row['network']:>8} {row['value_transform']:>5} {row['precision']:>9} {row['sample_ms']:>10.2f} "
               f"{row['gradient_ms']:>8.2f} {row['priority_ms']:>8.2f} {row['total_ms']:>9.2f} "
               f"{row['ratio_to_mlp_float32']:>9.2f}")
+    print(f"--precision auto picks {auto} here ({reason})")
     out = Path(__file__).parent / "results" / "train_step.json"
-    out.write_text(json.dumps({"batch": args.batch, "rounds": args.rounds, "torch": torch.__version__,
-                               "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
-                               "rows": rows}, indent=1) + "\n")
+    out.write_text(json.dumps({"batch": args.batch, "rounds": args.rounds, "machine": machine_info(),
+                               "auto_precision": auto, "auto_precision_reason": reason, "rows": rows}, indent=1) + "\n")
     print(f"wrote {out}")
 
 

@@ -2,12 +2,14 @@
 
 Work proceeds in rounds of ``pairs`` (goal state, target initial state) pairs; round r draws its
 pairs from seed ``(seed, r)``, so a dataset is reproducible and an interrupted run resumes after
-the last finished round (each round is one shard, written atomically, then recorded in
-``metadata.json``). Generation stops once the dataset holds at least ``transitions``.
+the last finished round (each round is one shard, written atomically with its own record and
+checksums, then summarised in ``metadata.json``). Generation stops once the dataset holds at
+least ``transitions``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import itertools
 import multiprocessing
@@ -21,12 +23,11 @@ from tqdm import tqdm
 
 import rtg
 from rtg.search.beam import GAP_TOLERANCE, beam_search, genuine
-from rtg.search.dataset import finished_shards, load_dataset, read_metadata, write_metadata, write_shard
+from rtg.files import exclusive_lock
+from rtg.search.dataset import (finished_shards, load_dataset, read_metadata, read_round, write_metadata,
+                                 write_shard)
 
 __all__ = ["branching", "generate_dataset", "summary_table"]
-
-OLDER_DEFAULTS = {"action_mode": "discrete", "require_converged": True}  # of datasets written before these settings
-
 
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 8,
                      depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = GAP_TOLERANCE, pairs: int = 8,
@@ -35,43 +36,48 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
                      focus_shots: bool = True) -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
 
+    The dataset is rounds 0, 1, … up to the first at which it holds ``transitions``; round r is
+    the same whoever searches it (its pairs and the search's random draws come from seed
+    ``(seed, r)``, and it runs on one thread in one batch), so on one machine the dataset is
+    the same, bit for bit, for any ``workers`` and however often the run was interrupted. Across
+    CPU families it is not: vectorised transcendental functions and BLAS kernels differ in the
+    last bit, and the search's branching amplifies that (every stored transition is still a
+    true transition of the env that replayed it).
+
     Args:
-        out: dataset directory.
+        out: dataset directory; one generation at a time may write it (a lock file says who).
         task: one of ``rtg.TASKS``.
         transitions: stop once the dataset holds at least this many (>= 1).
         breadth, depth, min_improvement, gap_tolerance, patience, require_converged, focus_shots:
-            :func:`rtg.search.beam_search` settings (the beam ablation of the paper's Figure 9 varies breadth and depth).
-            Two defaults differ from ``beam_search``'s (Algorithm 1 with certified predecessors):
-            breadth 8, and ``require_converged=False``, so that a candidate whose replay lands
-            within ``gap_tolerance`` is a node even where the SQP stalled short of its tolerance.
-            Measured on 16 Gathering pairs (two rounds): the median beam closes 61 % of
-            ``r(s_T)`` with both, 41 % with breadth 8 alone, 21 % with neither (40 pairs). Such
-            nodes' chains hold in the object centres (the gap) but not exactly in angle: in the
-            Gathering dataset of those 16 pairs, 24 % of the genuine rows did not converge, and
-            their replays missed their node's largest object angle by a median 0.095 rad (q90
-            0.44) and its centres by 0.009; the converged rows' by 1e-9 and 1e-10.
+            :func:`rtg.search.beam_search` settings (the beam ablation of the paper's Figure 9
+            varies breadth and depth). Two defaults differ from ``beam_search``'s: breadth 8, and
+            ``require_converged=False``, so that a candidate whose replay lands within
+            ``gap_tolerance`` is a node even where the SQP stalled short of its tolerance.
         pairs: pairs searched together in one round (>= 1).
-        seed: base seed of the rounds.
+        seed: base seed of the rounds (>= 0).
         progress: show a progress bar (transitions, rate, ETA).
         action_mode: ``"discrete"`` (every action of every node) or ``"continuous"`` (the TD3
             variant: ``candidates`` sampled pushes per node, see :func:`rtg.search.beam_search`).
         candidates: continuous only: sampled pushes per node.
-        workers: rounds searched at once, each in its own single-threaded process. The
-            small batched solves of a search use a second core poorly (measured: one round on one
-            thread beside another gave 47.9 transitions/s, about what one round gets with both
-            threads), so two workers on two cores nearly double the rate. Every round is the one
-            a single worker would search, but the dataset holds the rounds that finished first:
-            once it reaches ``transitions`` the rounds still running are stopped, so it may lack
-            a round that one worker would have searched and hold a later one instead (a later,
-            larger run fills such gaps first).
+        workers: rounds searched at once, each in its own single-threaded process (the small
+            batched solves of a search use a second core poorly, so two workers on two cores
+            nearly double the rate). A worker's round that finishes beyond the dataset's last
+            round is kept on disk, outside the dataset, for a later, larger run.
 
     Raises:
-        ValueError: if ``out`` holds a dataset of another task or made with other settings.
+        ValueError: if an argument is out of range, or ``out`` holds a dataset of another task,
+            made with other settings or by an older format.
+        RuntimeError: if another generation is writing ``out``.
+        PermissionError: if ``out`` cannot be written (before any round is searched).
     """
     for name, value in (("transitions", transitions), ("breadth", breadth), ("depth", depth), ("pairs", pairs),
-                        ("candidates", candidates), ("workers", workers)):
-        if not isinstance(value, int) or value < 1:
+                        ("candidates", candidates), ("workers", workers), ("patience", patience)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    if task not in rtg.TASKS:
+        raise ValueError(f"task must be one of {rtg.TASKS}, got {task!r}")
     if action_mode not in rtg.envs.ACTION_MODES:
         raise ValueError(f"action_mode must be one of {rtg.envs.ACTION_MODES}, got {action_mode!r}")
     out = Path(out)
@@ -83,48 +89,91 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     hinged = bool(_env(task, seed, action_mode).sim.scene.joint_bodies.numel())
     if hinged:  # focus_shots acts on the chain shot only
         config["focus_shots"] = focus_shots
+    with exclusive_lock(out, "a dataset generation"):
+        return _generate(out, config, transitions, workers, progress)
+
+
+def _generate(out: Path, config: dict, transitions: int, workers: int, progress: bool) -> dict:
     if (out / "metadata.json").exists():
-        meta = read_metadata(out, task)
-        older = OLDER_DEFAULTS | ({"focus_shots": False} if hinged else {})  # hinged datasets from before the focus
-        if older | meta["config"] != config:
-            raise ValueError(f"{out} was generated with other settings {meta['config']}, not {config}")
+        meta = read_metadata(out, config["task"])
+        if meta["format_version"] == 1:
+            raise ValueError(f"{out} holds a dataset of format version 1 (shards without checksums); generate into "
+                             "a new folder")
+        if meta["config"] != config:
+            differ = sorted(k for k in config.keys() | meta["config"].keys() if meta["config"].get(k) != config.get(k))
+            raise ValueError(f"{out} was generated with other settings ({', '.join(differ)} differ): "
+                             f"{meta['config']}, not {config}")
     else:
-        meta = {"task": task, "rtg_version": rtg.__version__, "config": config, "rounds": []}
-    rounds = {r["round"]: r for r in meta["rounds"]}
-    done = [i for i in finished_shards(out) if i in rounds]
-    rounds = {i: rounds[i] for i in done}
-    total = sum(r["transitions"] for r in rounds.values())
-    # wall time of the generate calls (older datasets: their rounds', searched one at a time)
-    t_call, elapsed_before = time.perf_counter(), meta.get("elapsed_s", sum(r["wall_s"] for r in rounds.values()))
-    bar = tqdm(total=transitions, initial=min(total, transitions), unit="tr", dynamic_ncols=True, mininterval=2.0,
+        meta = {"task": config["task"], "rtg_version": rtg.__version__, "config": config, "rounds": []}
+    # every finished round, in the dataset or beyond it, from its shard's own record
+    rounds = {i: info["record"] for i in finished_shards(out) if (info := read_round(out, i)) and info["record"]}
+
+    def dataset_rounds() -> list[int]:  # rounds 0, 1, ... until the target is reached or a round is missing
+        chosen, total = [], 0
+        while total < transitions and len(chosen) in rounds:
+            total += rounds[len(chosen)]["transitions"]
+            chosen.append(len(chosen))
+        return chosen
+
+    def held() -> int:
+        return sum(rounds[i]["transitions"] for i in dataset_rounds())
+
+    t_call, elapsed_before = time.perf_counter(), meta.get("elapsed_s", 0.0)  # wall time of the generate calls
+    bar = tqdm(total=transitions, initial=min(held(), transitions), unit="tr", dynamic_ncols=True, mininterval=2.0,
                disable=not progress)
-    search = {"breadth": breadth, "depth": depth, "min_improvement": min_improvement, "gap_tolerance": gap_tolerance,
-              "patience": patience, "candidates": candidates, "require_converged": require_converged,
-              "focus_shots": focus_shots}
-    job = (str(out), task, action_mode, seed, pairs, search)
-    todo = (r for r in itertools.count() if r not in rounds)  # in order, filling any round an interruption left out
+    search = {k: config.get(k, default) for k, default in (
+        ("breadth", 8), ("depth", 16), ("min_improvement", 0.0), ("gap_tolerance", GAP_TOLERANCE), ("patience", 1),
+        ("candidates", 48), ("require_converged", False), ("focus_shots", True))}
+    job = (str(out), config["task"], config["action_mode"], config["seed"], config["pairs"], search)
+
+    def save() -> None:
+        chosen = dataset_rounds()
+        total = sum(rounds[i]["transitions"] for i in chosen)
+        meta.update(rounds=[rounds[i] for i in chosen], target_transitions=transitions, complete=total >= transitions,
+                    elapsed_s=elapsed_before + time.perf_counter() - t_call)
+        write_metadata(out, _summarise(meta))
 
     def record(entry: dict) -> None:
-        nonlocal total
         rounds[entry["round"]] = entry
-        total += entry["transitions"]
-        meta["rounds"] = [rounds[i] for i in sorted(rounds)]
-        meta["elapsed_s"] = elapsed_before + time.perf_counter() - t_call
-        write_metadata(out, _summarise(meta))
+        save()
+        bar.n = min(held(), transitions)
+        bar.refresh()
         bar.set_postfix(nodes=sum(x["expansions"] for x in meta["rounds"]))
 
+    def todo():  # the rounds the dataset still lacks, in order (so an interrupted run fills its gaps first)
+        return (r for r in itertools.count() if r not in rounds)
+
+    save()
     if workers == 1:
-        while total < transitions:
-            r = next(todo)
+        while held() < transitions:
+            r = next(todo())
             bar.set_description(f"round {r}")
-            record(_run_round(*job, r, bar.update))
+            with _one_thread():
+                record(_run_round(*job, r, bar.update))
     else:
-        _run_in_processes(job, todo, workers, lambda: total < transitions, record, bar)
+        _run_in_processes(job, todo, workers, lambda: held() < transitions, record, bar)
     bar.close()
-    meta["rounds"] = [rounds[i] for i in sorted(rounds)]
-    meta = _summarise(meta, load_dataset(out, task, action_mode), gap_tolerance)
+    save()
+    return _finish(out, meta)
+
+
+def _finish(out: Path, meta: dict) -> dict:
+    """The metadata with the statistics of the stored transitions, written and returned."""
+    data = load_dataset(out, meta["task"], meta["config"]["action_mode"])
+    meta = _summarise(meta, data, meta["config"]["gap_tolerance"])
     write_metadata(out, meta)
     return meta
+
+
+@contextlib.contextmanager
+def _one_thread():
+    """torch on one thread, as in a worker process, so a round's arithmetic is the same wherever it runs."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _run_round(out: str, task: str, action_mode: str, seed: int, pairs: int, search: dict, r: int,
@@ -135,16 +184,17 @@ def _run_round(out: str, task: str, action_mode: str, seed: int, pairs: int, sea
     goals = env.task.sample_goal_states(pairs, gen)
     targets = env.task.sample_initial_states(pairs, gen)
     data, stats = beam_search(env, goals, targets, return_stats=True, progress=progress, generator=gen, **search)
-    write_shard(out, r, data)
-    return {
+    entry = {
         "round": r, "transitions": data.batch_size[0], "expansions": stats.expansions,
         "candidates": stats.candidates, "wall_s": stats.wall_s, "reverse_s": stats.reverse_s,
         "transitions_per_depth": stats.transitions_per_depth, "initial_rank": stats.initial_rank,
         "best_rank": stats.best_rank, "depth_reached": stats.depth_reached,
         "closed_fraction": stats.closed_fraction().tolist(),
-        "sqp_iterations_median": float(np.median(stats.iterations)),
+        "sqp_iterations_median": float(np.median(stats.iterations)) if len(stats.iterations) else float("nan"),
         "converged_fraction": len(stats.gaps) / max(stats.candidates, 1),
     }
+    write_shard(out, r, data, entry)
+    return entry
 
 
 @functools.cache
@@ -172,9 +222,9 @@ def _run_round_reporting(job: tuple, r: int) -> dict:
 
 
 def _run_in_processes(job: tuple, todo, workers: int, short, record, bar) -> None:
-    """Rounds from ``todo`` in ``workers`` single-threaded processes while ``short()``, each finished
+    """Rounds from ``todo()`` in ``workers`` single-threaded processes while ``short()``, each finished
     round passed to ``record`` (in the order they finish); once the target is reached the rounds
-    still running, all beyond it, are stopped (their partial work is not kept)."""
+    still running are stopped (their partial work is not kept)."""
     single = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
     saved = {k: os.environ.get(k) for k in single}
     os.environ.update(single)  # inherited by the spawned workers
@@ -185,10 +235,12 @@ def _run_in_processes(job: tuple, todo, workers: int, short, record, bar) -> Non
         try:
             running: dict = {}
             while short():
-                while len(running) < workers:
-                    r = next(todo)
-                    running[r] = pool.apply_async(_run_round_reporting, (job, r))
-                    bar.set_description(f"rounds to {r}")
+                for r in todo():
+                    if len(running) == workers:
+                        break
+                    if r not in running:
+                        running[r] = pool.apply_async(_run_round_reporting, (job, r))
+                bar.set_description(f"rounds to {max(running)}")
                 time.sleep(0.5)
                 while not queue.empty():
                     bar.update(queue.get())

@@ -125,6 +125,9 @@ def test_chain_pushes_are_recovered_from_the_initial_guess():
 
 
 def test_priority_gives_the_full_shot_to_the_candidates_it_names_and_the_quick_rule_to_the_others():
+    # A row's result depends, in the last bits, on the batch it is solved in (vectorised sin/cos,
+    # BLAS kernels), and the shot amplifies that, so runs are compared bit for bit only where
+    # every row shares the same batches in both.
     env, _, s1, _, _, _ = chain_pushes(count=6)
     action = torch.randint(env.num_actions, (6,), generator=torch.Generator().manual_seed(4))
     quick = ((1, 1e-9),)  # the quick rule stops every shot that has not landed after one iteration
@@ -140,11 +143,18 @@ def test_priority_gives_the_full_shot_to_the_candidates_it_names_and_the_quick_r
     full = rs.reverse(s1, action)  # no priority: every candidate gets the full shot
     everyone = rs.reverse(s1, action, priority=lambda start, rows: torch.ones(len(rows), dtype=torch.bool))
     assert torch.equal(everyone["prev_state"], full["prev_state"])
+    nobody = rs.reverse(s1, action, priority=lambda start, rows: torch.zeros(len(rows), dtype=torch.bool))
     quick_only = ReverseSimulator(env, chain_slides=(), chain_give_up=quick).reverse(s1, action)
-    for rows, reference in ((slice(0, None, 2), full), (slice(1, None, 2), quick_only)):
-        assert torch.allclose(mixed["prev_state"][rows], reference["prev_state"][rows], atol=1e-9)
-        assert torch.equal(mixed["status"][rows], reference["status"][rows])
+    assert torch.equal(nobody["prev_state"], quick_only["prev_state"])
     assert not torch.equal(full["prev_state"], quick_only["prev_state"])  # the rules differ on these pushes
+    # the quick rows of the mixed run stop after the first iteration, which all rows share in both runs
+    missed = quick_only["status"] == STATUS.index("shot_missed")
+    odd = missed & (torch.arange(6) % 2 == 1)
+    assert odd.any() and torch.equal(mixed["prev_state"][odd], quick_only["prev_state"][odd])
+    assert torch.equal(mixed["status"][odd], quick_only["status"][odd])
+    rule = ReverseSimulator._either_rule(torch.arange(6) % 2 == 0, ((5, 0.2), (10, 0.1)), quick)
+    thresholds = {k: v.tolist() for k, v in rule}
+    assert thresholds == {1: [torch.inf, 1e-9] * 3, 5: [0.2, torch.inf] * 3, 10: [0.1, torch.inf] * 3}
 
 
 def test_the_coordinates_jacobian_matches_autograd():

@@ -202,20 +202,19 @@ def test_a_hinged_dataset_records_whether_its_shots_were_focused_and_refuses_the
         generate_dataset(tmp_path / "chain", **{**opts, "focus_shots": False})
 
 
-def test_rounds_searched_in_worker_processes_are_the_rounds_of_one_worker_and_gaps_are_filled(tmp_path):
+def test_a_dataset_searched_by_two_workers_is_the_one_worker_dataset_bit_for_bit_and_gaps_are_filled(tmp_path):
     opts = dict(task="gathering", breadth=1, depth=1, pairs=1, seed=3, progress=False)
     one = generate_dataset(tmp_path / "one", transitions=100, **opts)
     two = generate_dataset(tmp_path / "two", transitions=100, workers=2, **opts)
-    rounds = len(one["rounds"])
-    searched = [entry["round"] for entry in two["rounds"]]
-    assert abs(len(searched) - rounds) <= 1 and set(searched) <= set(range(rounds + 1))  # the first to finish
-    for r in set(searched) & set(range(rounds)):
-        a = TensorDict.load_memmap(tmp_path / "one" / "shards" / f"{r:05d}")
-        b = TensorDict.load_memmap(tmp_path / "two" / "shards" / f"{r:05d}")
-        assert (a == b).all()
-    assert two["elapsed_s"] > 0 and two["transitions_per_s"] == two["transitions"] / two["elapsed_s"]
+    rounds = [entry["round"] for entry in one["rounds"]]
+    assert [entry["round"] for entry in two["rounds"]] == rounds == list(range(len(rounds)))
+    assert one["complete"] and two["complete"] and one["transitions"] == two["transitions"] >= 100
     before = load_dataset(tmp_path / "one")
-    shutil.rmtree(tmp_path / "one" / "shards" / "00001")  # a round lost between others (an interrupted worker)
+    assert (before == load_dataset(tmp_path / "two")).all()  # same rounds, same rows, same bits
+    assert two["elapsed_s"] > 0 and two["transitions_per_s"] == two["transitions"] / two["elapsed_s"]
+    shutil.rmtree(tmp_path / "one" / "shards" / "00001")  # a round lost between others
+    with pytest.raises(ValueError, match="00001 is recorded in metadata.json but missing"):
+        load_dataset(tmp_path / "one")
     refilled = generate_dataset(tmp_path / "one", transitions=100, **opts)
-    assert [r["round"] for r in refilled["rounds"]] == list(range(rounds))
+    assert [r["round"] for r in refilled["rounds"]] == rounds
     assert (load_dataset(tmp_path / "one") == before).all()
