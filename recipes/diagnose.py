@@ -114,7 +114,8 @@ def main(argv: list[str] | None = None) -> None:
     env = rtg.make_env(task, num_envs=cfg["eval_episodes"], seed=cfg["eval_seed"], **extra)
     agent = make_dqn(env, gamma, num_cells=[int(h) for h in cfg["hidden"].split(",")],
                      value_transform=cfg.get("value_transform", "none"), layer_norm=cfg.get("layer_norm", False),
-                     architecture=cfg.get("network", "mlp"))
+                     architecture=cfg.get("network", "mlp"),
+                     precision=ckpt.get("precision", cfg.get("precision", "float32")))
     agent.load_state_dict(ckpt["agent"])
     gen = torch.Generator().manual_seed(cfg["eval_seed"])
     report = {"checkpoint": str(args.checkpoint), "budget": ckpt.get("budget", ckpt["interactions"]),

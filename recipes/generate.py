@@ -61,7 +61,7 @@ def main() -> None:
                                 args.gap_tolerance, args.pairs, args.seed, patience=args.patience, workers=args.workers,
                                 action_mode=args.action_mode, candidates=args.candidates,
                                 require_converged=args.require_converged, focus_shots=args.focus_shots)
-    except ValueError as err:
+    except (ValueError, RuntimeError, PermissionError) as err:
         parser.error(str(err))
     text = summary_table(meta)
     (args.out / "summary.txt").write_text(text)

@@ -19,9 +19,13 @@ pushes (paper §5.3; ``recipes/generate.py --action-mode continuous``).
 Evaluation every ``--eval-interval`` interactions runs the greedy policy from a fixed seeded set
 of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<algo>/seed<k>/``
 (``<method>`` alone for ``bc`` and ``cql``):
-``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one row per evaluation), a
-checkpoint (the run resumes from it when started again with the same options) and, with
-``--wandb``, an offline W&B run. Every default below is the paper's value where it gives one.
+``run.json`` (the options, written first: a folder of another run is refused before anything in
+it is touched), ``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one row per evaluation),
+a checkpoint after every evaluation (the run resumes from it when started again with the same
+options; killed at any moment, a resumed run gives the uninterrupted run's metrics) and, with
+``--wandb``, an offline W&B run. ``--precision auto`` trains in bfloat16 only where the CPU has
+native bf16 units (:func:`rtg.machine.choose_precision`); the log says which and why. Every
+default below is the paper's value where it gives one.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import io
 import json
 import time
 from dataclasses import dataclass
@@ -38,11 +43,14 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, PRECISIONS, RETURN_BOUND_KEY, VALUE_TRANSFORMS,
+from rtg.files import atomic_write_text, exclusive_lock
+from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info
+from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, VALUE_TRANSFORMS,
                        StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql,
                        make_dqn, make_td3, random_transitions, rcg_stages, scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
+from rtg.search.dataset import is_complete
 from rtg.search.figures import chain
 
 GAMMA = {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}  # Table 2
@@ -97,14 +105,14 @@ class Config:
     hidden: str = "512,512,128"
     network: str = "mlp"  # DQN / DDQN: "mlp" (the paper's) | "objects" (one head shared by all objects)
     layer_norm: bool = False  # DQN / DDQN: LayerNorm after every hidden layer (RLPD's critic; not in the paper)
-    precision: str = "float32"  # DQN / DDQN: "float32" | "bfloat16" (hidden layers in bfloat16, output layer float32)
+    precision: str = "auto"  # DQN / DDQN: "auto" | "float32" | "bfloat16" (hidden layers in bf16, output layer f32)
     bc_weight: float = 0.0  # TD3: > 0 adds TD3+BC's cloning term on the offline rows (2.5 in Fujimoto & Gu; not in the paper)
     out: str = "results"
     stop_after: int = 0  # >0: stop at the first checkpoint past this many interactions (rerun to resume)
     wandb: bool = False
 
 
-def parse() -> Config:
+def parse(argv: list[str] | None = None) -> Config:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Config):
         kind = f.type if isinstance(f.type, type) else eval(f.type)  # noqa: S307 (field annotations only)
@@ -112,38 +120,104 @@ def parse() -> Config:
             parser.add_argument(f"--{f.name.replace('_', '-')}", action="store_true")
         else:
             parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default, help="(default: %(default)s)")
-    cfg = Config(**vars(parser.parse_args()))
-    checks = [("task", cfg.task in rtg.TASKS, rtg.TASKS), ("algo", cfg.algo in ALGOS, ALGOS),
-              ("method", cfg.method in METHODS, METHODS), ("loss", cfg.loss in LOSS_FUNCTIONS, LOSS_FUNCTIONS),
-              ("value_transform", cfg.value_transform in VALUE_TRANSFORMS, VALUE_TRANSFORMS),
-              ("network", cfg.network in ARCHITECTURES, ARCHITECTURES),
-              ("precision", cfg.precision in PRECISIONS, PRECISIONS)]
-    for name, ok, allowed in checks:
-        if not ok:
-            parser.error(f"--{name.replace('_', '-')} must be one of {allowed}, got {getattr(cfg, name)!r}")
-    if cfg.algo == "td3" and cfg.method not in TD3_METHODS:
-        parser.error(f"--algo td3 runs --method {' / '.join(TD3_METHODS)}; {cfg.method!r} needs discrete pushes")
-    if not (cfg.priority_alpha >= 0 and 0 <= cfg.priority_beta <= 1 and cfg.max_grad_norm >= 0):
-        parser.error("--priority-alpha and --max-grad-norm must be >= 0 and --priority-beta in [0, 1]")
-    if (cfg.network != "mlp" or cfg.layer_norm or cfg.precision != "float32") and (
-            cfg.algo == "td3" or cfg.method in OFFLINE_METHODS):
-        parser.error("--network, --layer-norm and --precision shape the DQN / DDQN Q network; "
-                     "not for --algo td3 or --method bc / cql")
-    if cfg.bc_weight and not (cfg.algo == "td3" and cfg.method in REPLAY_METHODS):
-        parser.error(f"--bc-weight needs --algo td3 and a method with offline data ({' / '.join(REPLAY_METHODS)})")
-    if cfg.return_bound and not (cfg.value_transform == "log" and cfg.method in CHAIN_METHODS):
-        parser.error(f"--return-bound needs --value-transform log and --method {' / '.join(CHAIN_METHODS)} "
-                     "(the RTG chains)")
-    if cfg.interactions < cfg.num_envs or cfg.eval_interval < 1 or cfg.train_frequency < 1:
-        parser.error("--interactions must be >= --num-envs, and --eval-interval, --train-frequency >= 1")
+    cfg = Config(**vars(parser.parse_args(argv)))
+    try:
+        validate(cfg)
+    except ValueError as error:
+        parser.error(str(error))
     return cfg
 
 
+def validate(cfg: Config) -> None:
+    """Raise a ValueError naming the first option out of range (before any data is loaded or written)."""
+    flag = lambda name: f"--{name.replace('_', '-')}"  # noqa: E731
+    choices = [("task", rtg.TASKS), ("algo", ALGOS), ("method", METHODS), ("loss", LOSS_FUNCTIONS),
+               ("value_transform", VALUE_TRANSFORMS), ("network", ARCHITECTURES), ("precision", PRECISION_CHOICES)]
+    for name, allowed in choices:
+        if getattr(cfg, name) not in allowed:
+            raise ValueError(f"{flag(name)} must be one of {allowed}, got {getattr(cfg, name)!r}")
+    at_least = {"seed": 0, "interactions": 1, "num_envs": 1, "batch_size": 1, "buffer_size": 1, "train_frequency": 1,
+                "learning_starts": 0, "target_update_interval": 1, "floor_pushes": 0, "curriculum_window": 1,
+                "dataset_transitions": 1, "eval_interval": 1, "eval_episodes": 1, "eval_seed": 0, "stop_after": 0}
+    for name, low in at_least.items():
+        if getattr(cfg, name) < low:
+            raise ValueError(f"{flag(name)} must be an integer >= {low}, got {getattr(cfg, name)!r}")
+    unit = ("eps_init", "eps_end", "eps_fraction", "offline_fraction", "reset_fraction", "curriculum_threshold",
+            "priority_beta")
+    for name in unit:
+        if not 0.0 <= getattr(cfg, name) <= 1.0:
+            raise ValueError(f"{flag(name)} must be in [0, 1], got {getattr(cfg, name)!r}")
+    if not (cfg.lr > 0 and cfg.priority_alpha >= 0 and cfg.max_grad_norm >= 0 and cfg.bc_weight >= 0):
+        raise ValueError("--lr must be > 0, and --priority-alpha, --max-grad-norm and --bc-weight >= 0")
+    if not (cfg.gamma == -1.0 or 0.0 < cfg.gamma <= 1.0):
+        raise ValueError(f"--gamma must be in (0, 1], or -1 for Table 2's value of the task, got {cfg.gamma!r}")
+    if not (cfg.domain_randomization == -1.0 or cfg.domain_randomization >= 0.0):
+        raise ValueError(f"--domain-randomization must be >= 0, or -1 for App. D's value, got {cfg.domain_randomization!r}")
+    hidden = cfg.hidden.split(",")
+    if not all(h.strip().isdigit() and int(h) > 0 for h in hidden):
+        raise ValueError(f"--hidden must be comma-separated layer widths > 0, e.g. 512,512,128, got {cfg.hidden!r}")
+    if cfg.algo == "td3" and cfg.method not in TD3_METHODS:
+        raise ValueError(f"--algo td3 runs --method {' / '.join(TD3_METHODS)}; {cfg.method!r} needs discrete pushes")
+    if (cfg.network != "mlp" or cfg.layer_norm or cfg.precision == "bfloat16") and (
+            cfg.algo == "td3" or cfg.method in OFFLINE_METHODS):
+        raise ValueError("--network, --layer-norm and --precision bfloat16 shape the DQN / DDQN Q network; "
+                         "not for --algo td3 or --method bc / cql")
+    if cfg.bc_weight and not (cfg.algo == "td3" and cfg.method in REPLAY_METHODS):
+        raise ValueError(f"--bc-weight needs --algo td3 and a method with offline data ({' / '.join(REPLAY_METHODS)})")
+    if cfg.return_bound and not (cfg.value_transform == "log" and cfg.method in CHAIN_METHODS):
+        raise ValueError(f"--return-bound needs --value-transform log and --method {' / '.join(CHAIN_METHODS)} "
+                         "(the RTG chains)")
+    if cfg.interactions < cfg.num_envs:
+        raise ValueError(f"--interactions ({cfg.interactions}) must be >= --num-envs ({cfg.num_envs})")
+
+
+def differing_options(saved: dict, cfg: Config) -> list[str]:
+    """The options in which a saved run's config differs from ``cfg`` (options added since take their
+    defaults; ``stop_after`` may differ)."""
+    saved = dataclasses.asdict(Config()) | saved
+    return [f"--{k.replace('_', '-')} {saved[k]!r} (now {v!r})" for k, v in dataclasses.asdict(cfg).items()
+            if k != "stop_after" and saved.get(k) != v]
+
+
 def train(cfg: Config) -> Path:
+    validate(cfg)
     offline_only = cfg.method in OFFLINE_METHODS
     name = cfg.method if offline_only else f"{cfg.method}-{cfg.algo}"
     run = Path(cfg.out) / cfg.task / name / f"seed{cfg.seed}"
-    run.mkdir(parents=True, exist_ok=True)
+    with exclusive_lock(run, "a training run"):
+        _train(cfg, run, offline_only)
+    return run
+
+
+def _claim(run: Path, cfg: Config) -> tuple[str, str]:
+    """Check that ``run`` is empty or holds this run, record its options in ``run.json``, and
+    return the precision it trains in (chosen once, kept on resume) and why."""
+    info, ckpt_path = run / "run.json", run / "checkpoint.pt"
+    if info.exists():
+        saved = json.loads(info.read_text())
+    elif ckpt_path.exists():  # (runs from before run.json)
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        saved = {"config": ckpt["config"], "precision": ckpt.get("precision", ckpt["config"].get("precision", "float32")),
+                 "precision_reason": "as the checkpoint was trained"}
+    else:
+        saved = None
+    if saved is not None:
+        differ = differing_options(saved["config"], cfg)
+        if differ:
+            raise SystemExit(f"{run} holds a run with other options ({'; '.join(differ)}); use another --out")
+        return saved["precision"], saved["precision_reason"] + " (kept from the run's start)"
+    if cfg.algo == "td3" or cfg.method in OFFLINE_METHODS:
+        precision, reason = "float32", "the only precision of this learner"
+    else:
+        precision, reason = choose_precision(cfg.precision)
+    atomic_write_text(info, json.dumps({"config": dataclasses.asdict(cfg), "precision": precision,
+                                        "precision_reason": reason, "machine": machine_info()}, indent=1))
+    return precision, reason
+
+
+def _train(cfg: Config, run: Path, offline_only: bool) -> None:
+    precision, reason = _claim(run, cfg)
+    tqdm.write(f"{run}: training in {precision} ({reason})")
     torch.manual_seed(cfg.seed)
     gamma = GAMMA[cfg.task] if cfg.gamma < 0 else cfg.gamma
     mode = "continuous" if cfg.algo == "td3" else "discrete"
@@ -168,6 +242,9 @@ def train(cfg: Config) -> Path:
         path = Path(cfg.dataset or f"data/{cfg.task}" + "-continuous" * (mode == "continuous"))
         if not (path / "metadata.json").exists():
             generate_dataset(path, cfg.task, cfg.dataset_transitions, seed=cfg.seed, action_mode=mode)
+        elif not is_complete(meta := read_metadata(path, cfg.task, mode)):  # an interrupted generation: finish it
+            tqdm.write(f"{path}: the dataset's generation was interrupted; finishing it first")
+            generate_dataset(path, transitions=meta["target_transitions"], **meta["config"])
         data = load_dataset(path, cfg.task, mode)
         dataset_id = {k: read_metadata(path, cfg.task)[k] for k in ("config", "transitions", "rtg_version")}
         if cfg.method == "random":  # the same amount of random-exploration data
@@ -201,21 +278,17 @@ def train(cfg: Config) -> Path:
                          target_update_interval=cfg.target_update_interval, loss_function=cfg.loss,
                          max_grad_norm=cfg.max_grad_norm, value_transform=cfg.value_transform,
                          floor_pushes=cfg.floor_pushes, layer_norm=cfg.layer_norm,
-                         architecture=cfg.network, precision=cfg.precision)
+                         architecture=cfg.network, precision=precision)
 
     # ---- resume
     ckpt_path = run / "checkpoint.pt"
     # budget: loop progress in interactions; equal to the env interactions, except that the offline
     # methods take the same gradient steps without interacting
-    budget, interactions, grad_steps = 0, 0, 0
+    budget, interactions, grad_steps, owed = 0, 0, 0, 0.0  # owed: gradient steps due
     next_eval, timing = cfg.eval_interval, {"sim": 0.0, "sample": 0.0, "grad": 0.0}
     td = env.reset()
     if ckpt_path.exists():
         ckpt = torch.load(ckpt_path, weights_only=False)
-        # (options added since the checkpoint was written take their defaults)
-        saved = dataclasses.asdict(Config()) | ckpt["config"] | {"stop_after": 0}
-        if saved != dataclasses.asdict(cfg) | {"stop_after": 0}:
-            raise SystemExit(f"{ckpt_path} belongs to a run with other options; use another --out")
         if ckpt.get("dataset") != dataset_id:
             raise SystemExit(f"{ckpt_path} was trained on another dataset ({ckpt.get('dataset')}), not {dataset_id}; "
                              "use another --out")
@@ -233,12 +306,12 @@ def train(cfg: Config) -> Path:
             curriculum.load_state_dict(ckpt["curriculum"])
         budget, interactions, grad_steps, next_eval, timing = (
             ckpt[k] for k in ("budget", "interactions", "grad_steps", "next_eval", "timing"))
+        owed = ckpt.get("owed", 0.0)
     logger = MetricsLog(run, resume_at=budget)
     wandb_run = _wandb(cfg, run) if cfg.wandb else None
 
     bar = tqdm(total=cfg.interactions, initial=budget, unit="it", dynamic_ncols=True, mininterval=2.0)
     losses: list[float] = []
-    owed = 0.0  # gradient steps due
     while budget < cfg.interactions:
         if not offline_only:
             t0 = time.perf_counter()
@@ -287,8 +360,8 @@ def train(cfg: Config) -> Path:
                         "offline": rb.offline.state_dict() if offline_fraction else None,
                         "env_rng": env.rng.get_state(), "torch_rng": torch.get_rng_state(), "td": td.clone(),
                         "buffer_rng": [rb.online._rng.get_state(), rb.offline._rng.get_state()],
-                        "budget": budget, "interactions": interactions, "grad_steps": grad_steps,
-                        "next_eval": next_eval, "timing": timing,
+                        "budget": budget, "interactions": interactions, "grad_steps": grad_steps, "owed": owed,
+                        "next_eval": next_eval, "timing": timing, "precision": precision,
                         "curriculum": curriculum.state_dict() if curriculum is not None else None},
                        ckpt_path.with_suffix(".tmp"))
             ckpt_path.with_suffix(".tmp").replace(ckpt_path)
@@ -297,7 +370,6 @@ def train(cfg: Config) -> Path:
     bar.close()
     if wandb_run is not None:
         wandb_run.finish()
-    return run
 
 
 def chain_pushes(path: Path, env, data) -> torch.Tensor:
@@ -318,28 +390,30 @@ class MetricsLog:
 
     ``resume_at``: budget of the checkpoint a run resumes from (0: a fresh run); rows written after
     that checkpoint, before an interruption, are dropped so the resumed curve has no duplicates.
+    Both files are replaced atomically (the JSONL first: it is the source of truth), so a kill at
+    any moment leaves every row up to the checkpoint in place.
     """
 
     def __init__(self, run: Path, resume_at: int = 0):
         self.csv, self.jsonl = run / "metrics.csv", run / "metrics.jsonl"
-        rows = []
+        self.rows = []
         if resume_at and self.jsonl.exists():
-            rows = [r for r in map(json.loads, self.jsonl.read_text().splitlines())
-                    if r.get("budget", r["interactions"]) <= resume_at]
-        for f in (self.csv, self.jsonl):
-            f.unlink(missing_ok=True)
-        for r in rows:
-            self.write(r)
+            lines = self.jsonl.read_text().splitlines()
+            self.rows = [r for r in map(json.loads, filter(None, lines)) if r.get("budget", r["interactions"]) <= resume_at]
+        self._save()
 
     def write(self, row: dict) -> None:
-        new = not self.csv.exists()
-        with self.csv.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                w.writeheader()
-            w.writerow(row)
-        with self.jsonl.open("a") as f:
-            f.write(json.dumps(row) + "\n")
+        self.rows.append(row)
+        self._save()
+
+    def _save(self) -> None:
+        atomic_write_text(self.jsonl, "".join(json.dumps(r) + "\n" for r in self.rows))
+        table = io.StringIO()
+        if self.rows:
+            w = csv.DictWriter(table, fieldnames=list(self.rows[0]))
+            w.writeheader()
+            w.writerows(self.rows)
+        atomic_write_text(self.csv, table.getvalue())
 
 
 def _wandb(cfg: Config, run: Path):

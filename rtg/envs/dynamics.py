@@ -43,6 +43,7 @@ def decode_discrete(action: torch.Tensor, num_objects: int) -> tuple[torch.Tenso
     """
     if action.dtype.is_floating_point or action.dtype == torch.bool:
         raise ValueError(f"discrete actions must be integers, got dtype {action.dtype}")
+    action = action.long()  # (a uint8 tensor would index as a mask)
     limit = DIRECTIONS * num_objects
     if ((action < 0) | (action >= limit)).any():
         raise ValueError(f"discrete actions must be in 0..{limit - 1}, got {action.unique().tolist()}")

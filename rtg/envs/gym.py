@@ -51,6 +51,7 @@ class PushGymEnv(gymnasium.Env):
             spec = self.env.action_spec
             self.action_space = spaces.Box(spec.space.low[0].numpy(), spec.space.high[0].numpy(), (4,), np.float32)
         self._td: TensorDict | None = None
+        self._ended = False
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -65,17 +66,23 @@ class PushGymEnv(gymnasium.Env):
             self._td = self.env.reset(TensorDict({"state": state}, [1]), set_state=True)
         else:
             self._td = self.env.reset()
+        self._ended = False
         return self._obs(self._td), self._info(self._td)
 
     def step(self, action):
         if self._td is None:
             raise RuntimeError("call reset() before step()")
-        if not self.action_space.contains(np.asarray(action, dtype=self.action_space.dtype)):
+        if self._ended:
+            raise RuntimeError("the episode has ended (terminated or truncated); call reset() before step()")
+        discrete = isinstance(self.action_space, spaces.Discrete)
+        given = np.asarray(action) if discrete else np.asarray(action, dtype=self.action_space.dtype)
+        if not self.action_space.contains(given):  # (a discrete action must be an integer: 3.7 is not 3)
             raise ValueError(f"action must lie in {self.action_space}, got {action!r}")
         dtype = torch.int64 if isinstance(self.action_space, spaces.Discrete) else torch.float32
         self._td["action"] = torch.as_tensor(np.asarray(action), dtype=dtype).reshape(self.env.action_spec.shape)
         out = self.env.step(self._td)["next"]
         self._td = out
+        self._ended = bool(out["done"][0, 0])
         reward = float(out["reward"][0, 0])
         return (self._obs(out), reward, bool(out["terminated"][0, 0]), bool(out["truncated"][0, 0]),
                 self._info(out))

@@ -9,6 +9,9 @@ here.
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -87,8 +90,10 @@ class PushEnv(EnvBase):
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if not push_stride > 0 or not workspace > 0:
-            raise ValueError(f"push_stride and workspace must be > 0, got {push_stride!r} and {workspace!r}")
+        for name, value in (("push_stride", push_stride), ("workspace", workspace)):
+            if not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        _check_seed(seed)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task, self.num_envs, self.action_mode, self.backend = task, int(num_envs), action_mode, backend
         self.horizon, self.push_stride, self.workspace = int(horizon), float(push_stride), float(workspace)
@@ -133,6 +138,7 @@ class PushEnv(EnvBase):
                                         shape=(n,), device=dev)
 
     def _set_seed(self, seed: int | None) -> None:
+        _check_seed(seed)
         self.rng = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
 
     # ------------------------------------------------------------------ reset pool
@@ -190,6 +196,9 @@ class PushEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = tensordict.get("state").to("cpu", torch.float64)
+        if not torch.isfinite(state).all():
+            bad = (~torch.isfinite(state)).flatten(1).any(1).nonzero().flatten().tolist()
+            raise ValueError(f"'state' must be finite; NaN or inf in batch elements {bad}")
         action = tensordict.get("action").cpu()
         if self.action_mode == "discrete":
             out = self.dynamics.discrete(state, *decode_discrete(action.reshape(self.num_envs), self.task.num_objects))
@@ -250,6 +259,11 @@ class PushEnv(EnvBase):
 
 def _integer_at_least(**values: tuple[int, int]) -> None:
     for name, (v, low) in values.items():
-        if isinstance(v, bool) or int(v) != v or v < low:
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+
+
+def _check_seed(seed) -> None:
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0):
+        raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
 

@@ -154,8 +154,10 @@ class ReverseSimulator:
         predecessors that move a beam on, and they are also the shots that land late.
         """
         flat, lead = self._flat(state)
+        action = torch.as_tensor(action)
         if self.env.action_mode == "discrete":
-            action = torch.as_tensor(action).expand(lead).reshape(-1)
+            _broadcasts("action", action.shape, lead)
+            action = action.expand(lead).reshape(-1)
             body, angle = decode_discrete(action, self.sim.num_bodies - 1)
             direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
             problem = PushTrajectory(self.sim, flat, self.env.push_stride * direction, self.substeps, body=body,
@@ -165,7 +167,10 @@ class ReverseSimulator:
                 replayed, valid = self.env.dynamics.discrete(prev, body[rows], angle[rows])
                 return {"prev_state": prev, "replayed_state": replayed, "push_valid": valid}
         else:
-            action = torch.as_tensor(action, dtype=torch.float64).expand(*lead, 4).reshape(-1, 4)
+            _broadcasts("action", action.shape, (*lead, 4))
+            action = action.to(torch.float64).expand(*lead, 4).reshape(-1, 4)
+            if not torch.isfinite(action).all():
+                raise ValueError("action must be finite")
             body, problem = None, PushTrajectory(self.sim, flat, action[:, 2:], self.substeps, start=action[:, :2],
                                                  backend=self.backend)
 
@@ -209,6 +214,9 @@ class ReverseSimulator:
         flat, lead = self._flat(state)
         n = self.sim.num_bodies
         body = torch.as_tensor(body)
+        displacement = torch.as_tensor(displacement)
+        _broadcasts("body", body.shape, lead)
+        _broadcasts("displacement", displacement.shape, (*lead, 2))
         if body.dtype.is_floating_point or body.dtype == torch.bool or ((body < 1) | (body >= n)).any():
             raise ValueError(f"body must hold integers in 1..{n - 1}, got {body.unique().tolist()}")
         body = body.expand(lead).reshape(-1)
@@ -235,6 +243,10 @@ class ReverseSimulator:
         n = self.sim.num_bodies
         if state.shape[-2:] != (n, 6):
             raise ValueError(f"state must have shape (..., {n}, 6), got {tuple(state.shape)}")
+        if state.numel() == 0:
+            raise ValueError(f"state holds no states (shape {tuple(state.shape)})")
+        if not torch.isfinite(state).all():
+            raise ValueError("state must be finite (it holds NaN or inf)")
         return state.reshape(-1, n, 6), state.shape[:-2]
 
     def _solve(self, problem: PushTrajectory, flat: torch.Tensor, body: torch.Tensor | None, replay: Replay,
@@ -539,3 +551,14 @@ class ReverseSimulator:
             hits[:, b] |= hp[:, col] & pushed[:, a]
             hits[:, a] |= hp[:, col] & pushed[:, b]
         return hits
+
+
+def _broadcasts(name: str, shape: torch.Size, target: tuple) -> None:
+    """Raise a ValueError naming ``name`` unless ``shape`` broadcasts to ``target`` (the states' batch)."""
+    try:
+        ok = torch.broadcast_shapes(shape, target) == torch.Size(target)
+    except RuntimeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} of shape {tuple(shape)} does not match the states' batch: expected {tuple(target)} "
+                         "or a shape that broadcasts to it")

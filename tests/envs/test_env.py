@@ -179,3 +179,23 @@ def test_bad_input_names_the_argument():
     td["action"] = torch.tensor([[0.0, 0.0, 3.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
     with pytest.raises(ValueError, match="continuous actions"):
         cont.step(td)
+
+
+@pytest.mark.parametrize("kwargs, name", [({"num_envs": 2.0}, "num_envs"), ({"push_stride": float("inf")}, "push_stride"),
+                                          ({"workspace": float("nan")}, "workspace"), ({"seed": -1}, "seed"),
+                                          ({"seed": 1.5}, "seed")])
+def test_a_careless_env_argument_is_named(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        rtg.make_env("gathering", **kwargs)
+
+
+def test_a_nan_state_is_refused_and_a_uint8_action_is_an_index_not_a_mask():
+    env = rtg.make_env("gathering", num_envs=2, seed=0)
+    td = env.reset()
+    td["action"] = torch.tensor([9, 17])
+    reference = env.step(td.clone())["next", "state"]
+    td["action"] = torch.tensor([9, 17], dtype=torch.uint8)
+    assert torch.equal(env.step(td.clone())["next", "state"], reference)
+    td["state"][1, 3, 2] = float("nan")
+    with pytest.raises(ValueError, match=r"'state' must be finite; NaN or inf in batch elements \[1\]"):
+        env.step(td)

@@ -32,6 +32,19 @@ def test_gymnasium_reset_to_state_success_and_render():
         env.reset(options={"start": goal.numpy()})
 
 
+def test_gymnasium_refuses_a_fractional_action_and_a_step_after_the_episode_ended():
+    env = gymnasium.make("rtg/Gathering-v0", horizon=1).unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action must lie in Discrete"):
+        env.step(3.7)
+    *_, terminated, truncated, _ = env.step(np.int64(3))
+    assert terminated or truncated
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(3)
+    env.reset()
+    env.step(3)
+
+
 def test_render_draws_goal_regions_and_objects_in_their_colours():
     env = rtg.make_env("sorting")
     task = env.task

@@ -164,6 +164,19 @@ def test_reverse_pushes_names_bad_arguments():
         ReverseSimulator(rtg.make_env("gathering", seed=0)).reverse_pushes(s, torch.tensor([1]), torch.tensor([[1.0, 0.0]]))
 
 
+def test_reverse_names_mismatched_empty_and_nan_input():
+    env = rtg.make_env("gathering", num_envs=1, seed=0)
+    rs = ReverseSimulator(env)
+    s = env.task.sample_goal_states(2, torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match=r"action of shape \(3,\) does not match the states' batch: expected \(2,\)"):
+        rs.reverse(s, torch.tensor([1, 2, 3]))
+    with pytest.raises(ValueError, match="state holds no states"):
+        rs.reverse(s[:0], torch.zeros(0, dtype=torch.long))
+    s[1, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="state must be finite"):
+        rs.reverse(s, torch.tensor([1, 2]))
+
+
 def test_an_object_boxed_in_behind_is_infeasible_and_never_overlaps():
     env = rtg.make_env("gathering", num_envs=1, seed=0)
     s = env.task.sample_initial_states(1, torch.Generator().manual_seed(2))

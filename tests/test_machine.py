@@ -1,0 +1,36 @@
+"""rtg.machine: what a benchmark records of its machine, and which precision `auto` picks."""
+
+import warnings
+
+import pytest
+
+from rtg import machine
+
+
+def test_machine_info_names_the_cpu_its_flags_and_threads():
+    info = machine.machine_info()
+    assert info["cpu"] and isinstance(info["cpu_flags"], list) and info["torch_threads"] >= 1
+    assert set(info["cpu_flags"]) <= machine.cpu_flags()
+    assert info["native_bf16"] == bool(machine.cpu_flags() & set(machine.BF16_FLAGS)) or info["machine"] != "x86_64"
+
+
+@pytest.mark.parametrize("native, speedup, expected", [(False, 9.0, "float32"), (True, 1.4, "bfloat16"),
+                                                       (True, 0.9, "float32")])
+def test_auto_picks_bfloat16_only_with_native_units_that_a_probe_finds_faster(monkeypatch, native, speedup, expected):
+    monkeypatch.setattr(machine, "native_bf16", lambda device="cpu": native)
+    monkeypatch.setattr(machine, "_probe_speedup", lambda: speedup)
+    precision, reason = machine.choose_precision("auto")
+    assert precision == expected and reason.startswith("auto: ")
+    assert ("no native bf16" in reason) == (not native)
+
+
+def test_bfloat16_asked_for_without_native_units_is_kept_with_a_warning(monkeypatch):
+    monkeypatch.setattr(machine, "native_bf16", lambda device="cpu": False)
+    with pytest.warns(RuntimeWarning, match="no native bf16 units"):
+        assert machine.choose_precision("bfloat16")[0] == "bfloat16"
+    monkeypatch.setattr(machine, "native_bf16", lambda device="cpu": True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert machine.choose_precision("bfloat16") == ("bfloat16", "asked for")
+    with pytest.raises(ValueError, match=r"precision must be one of \('auto', 'float32', 'bfloat16'\)"):
+        machine.choose_precision("fp16")
