@@ -12,7 +12,8 @@ interleaved, round by round, so that load drifts hit them alike; medians are rep
 Usage:
     python bench/train_step.py [--batch 512] [--rounds 40]
 
-Writes bench/results/train_step.json next to this file.
+Writes bench/results/train_step.json next to this file: one entry per CPU model, so that runs on
+different machines sit side by side instead of replacing each other.
 """
 
 from __future__ import annotations
@@ -94,9 +95,24 @@ def main() -> None:
               f"{row['ratio_to_mlp_float32']:>9.2f}")
     print(f"--precision auto picks {auto} here ({reason})")
     out = Path(__file__).parent / "results" / "train_step.json"
-    out.write_text(json.dumps({"batch": args.batch, "rounds": args.rounds, "machine": machine_info(),
-                               "auto_precision": auto, "auto_precision_reason": reason, "rows": rows}, indent=1) + "\n")
-    print(f"wrote {out}")
+    machine = machine_info()
+    run = {"command": f"python bench/train_step.py --batch {args.batch} --rounds {args.rounds}", "machine": machine,
+           "auto_precision": auto, "auto_precision_reason": reason, "rows": rows}
+    kept = [m for m in _per_cpu(out) if m["machine"].get("cpu") != machine["cpu"]]
+    out.write_text(json.dumps({"per_cpu": kept + [run]}, indent=1) + "\n")
+    print(f"wrote {out} (this CPU's entry; {len(kept)} other CPU{'s' * (len(kept) != 1)} kept)")
+
+
+def _per_cpu(out: Path) -> list[dict]:
+    """The entries of ``out``, one per CPU (a file from before the machine was recorded is one entry of its own)."""
+    if not out.exists():
+        return []
+    old = json.loads(out.read_text())
+    if "per_cpu" in old:
+        return old["per_cpu"]
+    return [{"command": f"python bench/train_step.py --batch {old['batch']} --rounds {old['rounds']}",
+             "machine": {"cpu": "unrecorded: a 2-core x86 CPU with AMX", "torch": old.get("torch"),
+                         "torch_threads": old.get("threads")}, "rows": old["rows"]}]
 
 
 if __name__ == "__main__":

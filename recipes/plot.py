@@ -5,7 +5,8 @@
 Reads every ``<runs>/<method>-<algo>/seed*/metrics.jsonl`` written by ``recipes/train.py``; writes
 ``<runs>/<metric>.png`` (one curve per method, the band is ± one std over seeds) and
 ``<runs>/summary.csv`` (one row per run: method, seed, env interactions, gradient steps, final
-success rate, episode length and return). The x axis is the run's budget in interactions: for the
+success rate, episode length and return, and the CPU and precision the run's ``run.json``
+records, ``unrecorded`` for runs from before it). The x axis is the run's budget in interactions: for the
 offline methods (BC, CQL), which never interact, the gradient steps an online run of that many
 interactions takes.
 """
@@ -33,15 +34,28 @@ def label(run_dir: str) -> str:
     return algo if method == "vanilla" else run_dir
 
 
-def read_runs(root: Path) -> dict[str, dict[int, list[dict]]]:
-    """``{method label: {seed: rows}}`` for every run under ``root``."""
+def read_runs(root: Path) -> tuple[dict[str, dict[int, list[dict]]], dict[tuple[str, int], Path]]:
+    """``{method label: {seed: rows}}`` for every run under ``root``, and each run's folder."""
     runs: dict[str, dict[int, list[dict]]] = {}
+    folders: dict[tuple[str, int], Path] = {}
     for log in sorted(root.glob("*/seed*/metrics.jsonl")):
         rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         if rows:
             method, seed = label(log.parent.parent.name), int(log.parent.name.removeprefix("seed"))
             runs.setdefault(method, {})[seed] = rows
-    return runs
+            folders[method, seed] = log.parent
+    return runs, folders
+
+
+def machine(run: Path) -> tuple[str, str]:
+    """``(CPU model with its bf16 flags, precision)`` of the run at ``run`` (its ``run.json``)."""
+    info = run / "run.json"
+    if not info.exists():
+        return "unrecorded", "unrecorded"
+    saved = json.loads(info.read_text())
+    cpu = saved["machine"]
+    flags = [f for f in cpu["cpu_flags"] if f.startswith(("amx", "avx512"))] or ["no avx512 / amx"]
+    return f"{cpu['cpu']} ({', '.join(flags)})", saved["precision"]
 
 
 def main() -> None:
@@ -49,7 +63,7 @@ def main() -> None:
     parser.add_argument("--runs", type=Path, default=Path("results/gathering"))
     parser.add_argument("--metric", choices=METRICS, default="success_rate")
     args = parser.parse_args()
-    runs = read_runs(args.runs)
+    runs, folders = read_runs(args.runs)
     if not runs:
         parser.error(f"no metrics.jsonl under {args.runs}/<method>-<algo>/seed*/")
 
@@ -77,11 +91,12 @@ def main() -> None:
 
     with (args.runs / "summary.csv").open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["method", "seed", "interactions", "grad_steps", *METRICS])
+        w.writerow(["method", "seed", "interactions", "grad_steps", *METRICS, "cpu", "precision"])
         for method, seeds in sorted(runs.items()):
             for seed, rows in sorted(seeds.items()):
-                last = rows[-1]
-                w.writerow([method, seed, last["interactions"], last["grad_steps"], *(last[m] for m in METRICS)])
+                last, folder = rows[-1], folders[method, seed]
+                w.writerow([method, seed, last["interactions"], last["grad_steps"], *(last[m] for m in METRICS),
+                            *machine(folder)])
     print(f"wrote {out} and {args.runs / 'summary.csv'}")
 
 

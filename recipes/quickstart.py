@@ -62,8 +62,8 @@ def main() -> None:
 
     # one greedy episode of the RTG agent, rendered
     env = rtg.make_env("gathering", num_envs=1, seed=args.seed)
-    agent = make_dqn(env, gamma=0.8, double=True, **AGENT)
     ckpt = torch.load(runs / "gathering" / "rtg-ddqn" / f"seed{args.seed}" / "checkpoint.pt", weights_only=False)
+    agent = make_dqn(env, gamma=0.8, double=True, precision=ckpt["precision"], **AGENT)
     agent.load_state_dict(ckpt["agent"])
     start = env.task.sample_initial_states(1, torch.Generator().manual_seed(args.seed + 7))
     td = env.reset(TensorDict({"state": start}, [1]), set_state=True)

@@ -108,29 +108,16 @@ def test_a_folder_of_another_run_is_refused_naming_the_option_and_nothing_in_it_
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and p.name != ".lock"} == before
 
 
-def test_train_finishes_a_dataset_whose_generation_was_interrupted(tmp_path, monkeypatch):
-    import rtg.search.generate as generate
-
-    calls = []
-    real = generate._run_round
-
-    def interrupted(*args, **kwargs):
-        calls.append(1)
-        if len(calls) > 1:
-            raise KeyboardInterrupt  # the second round never finishes
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(generate, "_run_round", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        generate_dataset(tmp_path / "data", "gathering", transitions=150, breadth=1, depth=1, pairs=1, progress=False)
-    monkeypatch.undo()
+def test_train_finishes_a_dataset_whose_generation_was_interrupted(tmp_path):
+    data = tmp_path / "data"
+    options = dict(task="gathering", transitions=150, breadth=1, depth=1, pairs=1, seed=0)
+    assert _kill_when(_command("generate.py", out=data, **options), lambda: len(finished_shards(data)) >= 1)
     with pytest.raises(ValueError, match="unfinished"):
-        load_dataset(tmp_path / "data")
+        load_dataset(data)
     recipe = _recipe()
     recipe.train(recipe.Config(method="rtg", interactions=200, eval_interval=200, learning_starts=100, eval_episodes=4,
-                               hidden="16", batch_size=16, buffer_size=500, dataset=str(tmp_path / "data"),
-                               out=str(tmp_path / "runs")))
-    meta = json.loads((tmp_path / "data" / "metadata.json").read_text())
+                               hidden="16", batch_size=16, buffer_size=500, dataset=str(data), out=str(tmp_path / "runs")))
+    meta = json.loads((data / "metadata.json").read_text())
     assert meta["complete"] and meta["transitions"] >= 150
 
 

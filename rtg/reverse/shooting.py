@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import torch
 
+from rtg.sim.geometry import wrap_angle
 from rtg.sim.scene import Scene
 
 __all__ = ["HingeCoordinates", "Shot", "shoot"]
@@ -160,7 +161,7 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
 
     def residual(traj: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         d = traj[:, -1, 1:] - end[rows, 1:]
-        turn = torch.atan2(torch.sin(d[..., 2]), torch.cos(d[..., 2])) * length_scale
+        turn = wrap_angle(d[..., 2]) * length_scale
         return torch.cat([d[..., :2].flatten(1), turn], -1)
 
     def residual_jacobian(zr: torch.Tensor, traj: torch.Tensor, st: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:

@@ -22,6 +22,7 @@ from rtg.reverse.sqp import SQPOptions, StagedProblem, solve_sqp
 from rtg.reverse.shooting import HingeCoordinates, shoot
 from rtg.reverse.trajectory import PushTrajectory
 from rtg.sim import drive_pusher, pusher_start
+from rtg.sim.geometry import wrap_angle
 from rtg.sim.scenes import PARKED, overlapping_pairs
 
 __all__ = ["STATUS", "ReverseSimulator"]
@@ -453,7 +454,7 @@ class ReverseSimulator:
         best = shot.miss.reshape(K, B).argmin(0) * B + torch.arange(B)
         traj, start = shot.trajectory[best], shot.start[best]
         miss = end[:, 1:, :3] - traj[:, -1, 1:]
-        miss[..., 2] = torch.atan2(torch.sin(miss[..., 2]), torch.cos(miss[..., 2]))
+        miss[..., 2] = wrap_angle(miss[..., 2])
         traj[:, :, 1:] += (torch.arange(h + 1, dtype=end.dtype) / h)[None, :, None, None] * miss[:, None]
         v = problem.pack(traj, start)
         return v, torch.isfinite(shot.miss[best]) & problem.valid(v, torch.arange(B)), shot.miss[best]
@@ -502,7 +503,7 @@ class ReverseSimulator:
                 break
             traj = drive_pusher(self.sim, alone, q, problem.displacement[rows], problem.h).trajectory
             offset = end[rows, :, :3] - traj[:, -1]  # traj: (b, h+1, n, 3)
-            offset[..., 2] = torch.atan2(torch.sin(offset[..., 2]), torch.cos(offset[..., 2]))
+            offset[..., 2] = wrap_angle(offset[..., 2])
             mine = pushed[rows]
             lead_shift = offset[torch.arange(rows.numel()), lead[rows], :2]  # the pusher follows the first pushed body
             settled = torch.where(mine[:, None, :, None], traj + offset[:, None], end[rows, None, :, :3].expand_as(traj))

@@ -9,7 +9,6 @@ least ``transitions``.
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import itertools
 import multiprocessing
@@ -40,9 +39,9 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     the same whoever searches it (its pairs and the search's random draws come from seed
     ``(seed, r)``, and it runs on one thread in one batch), so on one machine the dataset is
     the same, bit for bit, for any ``workers`` and however often the run was interrupted. Across
-    CPU families it is not: vectorised transcendental functions and BLAS kernels differ in the
-    last bit, and the search's branching amplifies that (every stored transition is still a
-    true transition of the env that replayed it).
+    CPU families it is not: LAPACK and BLAS kernels differ with the SIMD width in the last bit,
+    and the search's branching amplifies that (every stored transition is still a true
+    transition of the env that replayed it).
 
     Args:
         out: dataset directory; one generation at a time may write it (a lock file says who).
@@ -61,7 +60,8 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         candidates: continuous only: sampled pushes per node.
         workers: rounds searched at once, each in its own single-threaded process (the small
             batched solves of a search use a second core poorly, so two workers on two cores
-            nearly double the rate). A worker's round that finishes beyond the dataset's last
+            nearly double the rate); one worker searches in this process where torch runs on
+            one thread here, and in a worker process otherwise. A worker's round that finishes beyond the dataset's last
             round is kept on disk, outside the dataset, for a later, larger run.
 
     Raises:
@@ -144,12 +144,11 @@ def _generate(out: Path, config: dict, transitions: int, workers: int, progress:
         return (r for r in itertools.count() if r not in rounds)
 
     save()
-    if workers == 1:
+    if workers == 1 and torch.get_num_threads() == 1:  # (else in a single-threaded worker: see _run_in_processes)
         while held() < transitions:
             r = next(todo())
             bar.set_description(f"round {r}")
-            with _one_thread():
-                record(_run_round(*job, r, bar.update))
+            record(_run_round(*job, r, bar.update))
     else:
         _run_in_processes(job, todo, workers, lambda: held() < transitions, record, bar)
     bar.close()
@@ -163,17 +162,6 @@ def _finish(out: Path, meta: dict) -> dict:
     meta = _summarise(meta, data, meta["config"]["gap_tolerance"])
     write_metadata(out, meta)
     return meta
-
-
-@contextlib.contextmanager
-def _one_thread():
-    """torch on one thread, as in a worker process, so a round's arithmetic is the same wherever it runs."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run_round(out: str, task: str, action_mode: str, seed: int, pairs: int, search: dict, r: int,
@@ -224,7 +212,12 @@ def _run_round_reporting(job: tuple, r: int) -> dict:
 def _run_in_processes(job: tuple, todo, workers: int, short, record, bar) -> None:
     """Rounds from ``todo()`` in ``workers`` single-threaded processes while ``short()``, each finished
     round passed to ``record`` (in the order they finish); once the target is reached the rounds
-    still running are stopped (their partial work is not kept)."""
+    still running are stopped (their partial work is not kept).
+
+    A round's arithmetic depends on torch's thread count (multi-threaded BLAS kernels), so even
+    one worker runs in its own process unless this one is single-threaded already: switching a
+    process between thread counts (``torch.set_num_threads``) corrupts MKL's batched LU here.
+    """
     single = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
     saved = {k: os.environ.get(k) for k in single}
     os.environ.update(single)  # inherited by the spawned workers

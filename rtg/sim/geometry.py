@@ -16,6 +16,7 @@ __all__ = [
     "regular_polygon",
     "rectangle",
     "rotation",
+    "wrap_angle",
     "transform_points",
     "polygons_overlap",
     "edge_normals",
@@ -35,6 +36,21 @@ def rotation(theta: torch.Tensor) -> torch.Tensor:
     """
     c, s = torch.cos(theta), torch.sin(theta)
     return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+
+
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
+    """``angle`` wrapped into ``[-π, π]`` by exact arithmetic (no atan2).
+
+    ``atan2(sin a, cos a)`` would do the same, but torch evaluates ``atan2`` with SIMD code in the
+    body of a tensor and scalar code in its tail, which differ in the last bit, so a row's result
+    would depend on the batch it sits in; division, rounding and subtraction do not.
+
+    Example:
+        >>> import torch
+        >>> [round(x, 6) for x in wrap_angle(torch.tensor([3 * math.pi / 2, -0.5], dtype=torch.float64)).tolist()]
+        [-1.570796, -0.5]
+    """
+    return angle - (2 * math.pi) * torch.round(angle / (2 * math.pi))
 
 
 def transform_points(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:

@@ -207,7 +207,8 @@ def tracking_control(sim: Simulator, state: torch.Tensor, target: torch.Tensor) 
         force = force + inertia(tgt, p0, pm, st.mass[:1], st.moment[:1], prm.dt)[1]
     bound = force.new_tensor([prm.force_bound, prm.force_bound, prm.torque_bound])
     limit = math.tanh(_MAX_RAW)
-    return torch.atanh((force[:, 0] / bound).clamp(-limit, limit))
+    ratio = (force[:, 0] / bound).clamp(-limit, limit)
+    return 0.5 * (torch.log1p(ratio) - torch.log1p(-ratio))  # atanh, by a formula whose value is the same in any batch
 
 
 def drive_pusher(
