@@ -15,6 +15,7 @@ Takes a few minutes on two CPU cores; every step resumes if interrupted.
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -45,7 +46,8 @@ def main() -> None:
         parser.error("--transitions must be >= 1 and --interactions >= 1000")
 
     data = args.out / "data"
-    meta = generate_dataset(data, "gathering", args.transitions, breadth=2, depth=8, pairs=4, seed=args.seed)
+    meta = generate_dataset(data, "gathering", args.transitions, breadth=2, depth=8, pairs=4, seed=args.seed,
+                            workers=min(2, os.cpu_count() or 1))  # two rounds at once, one core each
     print(f"RTG dataset: {meta['transitions']} transitions in {meta['wall_s']:.0f} s, "
           f"{meta['reward_fraction']:.1%} end in the goal")
 

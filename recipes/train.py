@@ -62,6 +62,7 @@ REPLAY_METHODS = ("rtg", "random", "rtg_dr", "bc", "cql", "scripted")  # sample 
 RESET_POOL_METHODS = ("rtg", "random", "rtg_dr", "scripted")  # start half the episodes from the offline states
 OFFLINE_METHODS = ("bc", "cql")  # never interact
 CHAIN_METHODS = ("rtg", "rtg_dr")  # replay the RTG dataset itself, whose rows chain to the goal
+PHASES = ("policy", "env", "extend", "sample", "grad", "priority", "eval", "checkpoint")  # timed, in order
 REPLAY_KEYS = ["observation", "state", "action", ("next", "observation"), ("next", "state"), ("next", "reward"),
                ("next", "done"), ("next", "terminated"), ("next", "truncated")]
 
@@ -285,7 +286,7 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
     # budget: loop progress in interactions; equal to the env interactions, except that the offline
     # methods take the same gradient steps without interacting
     budget, interactions, grad_steps, owed = 0, 0, 0, 0.0  # owed: gradient steps due
-    next_eval, timing = cfg.eval_interval, {"sim": 0.0, "sample": 0.0, "grad": 0.0}
+    next_eval, timing = cfg.eval_interval, dict.fromkeys(PHASES, 0.0)
     td = env.reset()
     if ckpt_path.exists():
         ckpt = torch.load(ckpt_path, weights_only=False)
@@ -304,26 +305,30 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
         td["step_count"] = ckpt["td"]["step_count"]  # the episodes continue where they were
         if curriculum is not None:
             curriculum.load_state_dict(ckpt["curriculum"])
-        budget, interactions, grad_steps, next_eval, timing = (
-            ckpt[k] for k in ("budget", "interactions", "grad_steps", "next_eval", "timing"))
+        budget, interactions, grad_steps, next_eval = (ckpt[k] for k in ("budget", "interactions", "grad_steps",
+                                                                         "next_eval"))
+        timing |= {k: v for k, v in ckpt["timing"].items() if k in PHASES}
         owed = ckpt.get("owed", 0.0)
     logger = MetricsLog(run, resume_at=budget)
     wandb_run = _wandb(cfg, run) if cfg.wandb else None
 
     bar = tqdm(total=cfg.interactions, initial=budget, unit="it", dynamic_ncols=True, mininterval=2.0)
     losses: list[float] = []
+    lap = Laps(timing)
     while budget < cfg.interactions:
+        lap.start()
         if not offline_only:
-            t0 = time.perf_counter()
             with torch.no_grad():
                 td = agent.policy(td)
+            lap("policy")
             out, td = env.step_and_maybe_reset(td)
-            timing["sim"] += time.perf_counter() - t0
+            lap("env")
             stored = out.select(*REPLAY_KEYS)
             if cfg.return_bound:  # (no return known for the agent's own rows)
                 stored[RETURN_BOUND_KEY] = torch.zeros(cfg.num_envs)
             rb.extend(iher_rewards(env, stored) if cfg.method == "iher" else stored)
             agent.exploration.step(cfg.num_envs)
+            lap("extend")
             interactions += cfg.num_envs
             if curriculum is not None:
                 curriculum.record(out["next", "done"][:, 0], out["next", "reward"][:, 0] > 0)
@@ -332,22 +337,23 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
         if budget < cfg.learning_starts:
             continue
         owed += cfg.num_envs / cfg.train_frequency
+        lap.start()
         while owed >= 1:
             owed -= 1
-            t0 = time.perf_counter()
             batch = rb.sample()
-            t1 = time.perf_counter()
+            lap("sample")
             losses.append(agent.update(batch))
+            lap("grad")
             if "td_error" in batch.keys():  # (BC writes none: its sampling stays uniform)
                 rb.update_tensordict_priority(batch)
-            timing["sample"] += t1 - t0
-            timing["grad"] += time.perf_counter() - t1
+            lap("priority")
             grad_steps += 1
         if budget >= next_eval or budget >= cfg.interactions:
             next_eval += cfg.eval_interval
-            row = {"budget": budget, "interactions": interactions, "grad_steps": grad_steps,
-                   **evaluate(eval_env, agent.greedy, eval_states), "loss": sum(losses) / max(len(losses), 1),
-                   **{f"time_{k}_s": v for k, v in timing.items()}}
+            scores = evaluate(eval_env, agent.greedy, eval_states)
+            lap("eval")
+            row = {"budget": budget, "interactions": interactions, "grad_steps": grad_steps, **scores,
+                   "loss": sum(losses) / max(len(losses), 1), **{f"time_{k}_s": v for k, v in timing.items()}}
             if curriculum is not None:
                 row["curriculum_stage"] = curriculum.stage
             losses.clear()
@@ -365,6 +371,7 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
                         "curriculum": curriculum.state_dict() if curriculum is not None else None},
                        ckpt_path.with_suffix(".tmp"))
             ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+            lap("checkpoint")
             if cfg.stop_after and budget >= cfg.stop_after:
                 break
     bar.close()
@@ -383,6 +390,22 @@ def chain_pushes(path: Path, env, data) -> torch.Tensor:
     torch.save({"metadata": metadata, "pushes": pushes}, cache.with_suffix(".tmp"))
     cache.with_suffix(".tmp").replace(cache)
     return pushes
+
+
+class Laps:
+    """Seconds per phase of the training loop: ``lap(phase)`` adds the time since the last lap (or
+    :meth:`start`) to ``totals[phase]``."""
+
+    def __init__(self, totals: dict[str, float]):
+        self.totals, self.last = totals, time.perf_counter()
+
+    def start(self) -> None:
+        self.last = time.perf_counter()
+
+    def __call__(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.totals[phase] += now - self.last
+        self.last = now
 
 
 class MetricsLog:
@@ -410,7 +433,7 @@ class MetricsLog:
         atomic_write_text(self.jsonl, "".join(json.dumps(r) + "\n" for r in self.rows))
         table = io.StringIO()
         if self.rows:
-            w = csv.DictWriter(table, fieldnames=list(self.rows[0]))
+            w = csv.DictWriter(table, fieldnames=list(dict.fromkeys(k for r in self.rows for k in r)))
             w.writeheader()
             w.writerows(self.rows)
         atomic_write_text(self.csv, table.getvalue())

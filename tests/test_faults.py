@@ -19,7 +19,6 @@ from tests.algos.test_train import _recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 GENERATION = dict(task="gathering", transitions=250, breadth=1, depth=2, pairs=1, seed=5)
-TIMING = ("time_sim_s", "time_sample_s", "time_grad_s")
 
 
 def _command(script: str, **options) -> list[str]:
@@ -47,7 +46,7 @@ def _kill_when(command: list[str], ready, timeout: float = 240.0) -> bool:
 
 
 def _rows(run: Path) -> list[dict]:
-    return [{k: v for k, v in json.loads(line).items() if k not in TIMING}
+    return [{k: v for k, v in json.loads(line).items() if not k.startswith("time_")}
             for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 

@@ -141,8 +141,7 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     _run(recipe, tmp_path / "split", "rtg", 800, tmp_path / "data", stop_after=400)  # interrupted at 400
     run = _run(recipe, tmp_path / "split", "rtg", 800, tmp_path / "data")  # resumes from the checkpoint
     resumed = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-    drop = ("time_sim_s", "time_sample_s", "time_grad_s")
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in drop} for r in rows]
+    strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("time_")} for r in rows]
     assert strip(resumed) == strip(full)
     # the diagnosis reads the run's checkpoint and its dataset
     _recipe("diagnose").main([str(run / "checkpoint.pt"), "--probe-states", "32"])
