@@ -87,7 +87,7 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="train_loop_"))
     dataset = args.dataset or work / "data"
     if args.dataset is None:
-        generate_dataset(dataset, "gathering", 3000, breadth=2, depth=8, pairs=4, progress=False)
+        generate_dataset(dataset, "gathering", 3000, breadth=2, depth=8, pairs=4, progress=False, workers=2)
 
     rows = []
     for name in args.learners:
