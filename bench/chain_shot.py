@@ -31,9 +31,9 @@ import numba
 import torch
 
 import rtg
+from rtg.machine import machine_info
 from rtg.reverse import ReverseSimulator
 from rtg.search import GAP_TOLERANCE, rank
-from rtg.machine import machine_info
 
 from reverse import within_tolerance  # bench/reverse.py, beside this file
 

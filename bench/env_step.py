@@ -23,8 +23,8 @@ import torch
 
 import rtg
 from rtg.envs import decode_discrete
-from rtg.sim import push
 from rtg.machine import machine_info
+from rtg.sim import push
 
 
 def measure(task: str, envs: int, repeats: int) -> dict:

@@ -30,8 +30,8 @@ from pathlib import Path
 import torch
 
 import rtg
-from rtg.sim import NewtonOptions, Simulator, mixed_scene, push, pusher_start, random_placements
 from rtg.machine import machine_info
+from rtg.sim import NewtonOptions, Simulator, mixed_scene, push, pusher_start, random_placements
 
 
 def random_actions(n: int, n_objects: int, gen: torch.Generator):

@@ -32,8 +32,8 @@ from pathlib import Path
 import torch
 
 import rtg
-from rtg.sim.scenes import PARKED
 from rtg.machine import machine_info
+from rtg.sim.scenes import PARKED
 
 
 def end_angles(env, body: int, start_angles: torch.Tensor, *, angle: float) -> torch.Tensor:

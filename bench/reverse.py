@@ -42,9 +42,9 @@ from scipy.optimize import minimize
 
 import rtg
 from rtg.envs import decode_discrete
+from rtg.machine import machine_info
 from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
 from rtg.search import GAP_TOLERANCE, sample_pushes
-from rtg.machine import machine_info
 
 CANDIDATES = 48  # per expansion in continuous mode, as in the discrete one
 

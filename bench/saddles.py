@@ -21,9 +21,9 @@ from pathlib import Path
 import torch
 
 import rtg
+from rtg.machine import machine_info
 from rtg.reverse import STATUS, ReverseSimulator
 from rtg.search import GAP_TOLERANCE, load_dataset, read_metadata
-from rtg.machine import machine_info
 
 
 def main() -> None:
@@ -52,7 +52,8 @@ def main() -> None:
     out_file = Path(__file__).parent / "results" / "saddles.json"
     out_file.parent.mkdir(exist_ok=True)
     out_file.write_text(json.dumps({"command": f"python bench/saddles.py --dataset {args.dataset} --count {args.count} "
-                                               f"--seed {args.seed}", "machine": machine_info(), "results": results}, indent=2))
+                                               f"--seed {args.seed}", "machine": machine_info(),
+                                    "results": results}, indent=2))
     print(f"wrote {out_file}")
 
 

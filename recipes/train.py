@@ -43,12 +43,12 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.files import atomic_write_text, exclusive_lock
-from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info
 from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, VALUE_TRANSFORMS,
                        StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql,
                        make_dqn, make_td3, random_transitions, rcg_stages, scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
+from rtg.files import atomic_write_text, exclusive_lock
+from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info
 from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
 from rtg.search.dataset import is_complete
 from rtg.search.figures import chain
@@ -153,7 +153,8 @@ def validate(cfg: Config) -> None:
     if not (cfg.gamma == -1.0 or 0.0 < cfg.gamma <= 1.0):
         raise ValueError(f"--gamma must be in (0, 1], or -1 for Table 2's value of the task, got {cfg.gamma!r}")
     if not (cfg.domain_randomization == -1.0 or cfg.domain_randomization >= 0.0):
-        raise ValueError(f"--domain-randomization must be >= 0, or -1 for App. D's value, got {cfg.domain_randomization!r}")
+        raise ValueError("--domain-randomization must be >= 0, or -1 for App. D's value, "
+                         f"got {cfg.domain_randomization!r}")
     hidden = cfg.hidden.split(",")
     if not all(h.strip().isdigit() and int(h) > 0 for h in hidden):
         raise ValueError(f"--hidden must be comma-separated layer widths > 0, e.g. 512,512,128, got {cfg.hidden!r}")
@@ -198,8 +199,8 @@ def _claim(run: Path, cfg: Config) -> tuple[str, str]:
         saved = json.loads(info.read_text())
     elif ckpt_path.exists():  # (runs from before run.json)
         ckpt = torch.load(ckpt_path, weights_only=False)
-        saved = {"config": ckpt["config"], "precision": ckpt.get("precision", ckpt["config"].get("precision", "float32")),
-                 "precision_reason": "as the checkpoint was trained"}
+        precision = ckpt.get("precision", ckpt["config"].get("precision", "float32"))
+        saved = {"config": ckpt["config"], "precision": precision, "precision_reason": "as the checkpoint was trained"}
     else:
         saved = None
     if saved is not None:
@@ -422,7 +423,8 @@ class MetricsLog:
         self.rows = []
         if resume_at and self.jsonl.exists():
             lines = self.jsonl.read_text().splitlines()
-            self.rows = [r for r in map(json.loads, filter(None, lines)) if r.get("budget", r["interactions"]) <= resume_at]
+            self.rows = [r for r in map(json.loads, filter(None, lines))
+                         if r.get("budget", r["interactions"]) <= resume_at]
         self._save()
 
     def write(self, row: dict) -> None:

@@ -16,7 +16,8 @@ from functools import cache
 
 import torch
 
-__all__ = ["BF16_FLAGS", "PRECISION_CHOICES", "choose_precision", "cpu_flags", "cpu_model", "machine_info", "native_bf16"]
+__all__ = ["BF16_FLAGS", "PRECISION_CHOICES", "choose_precision", "cpu_flags", "cpu_model", "machine_info",
+           "native_bf16"]
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # x86 CPU flags of native bfloat16 matrix arithmetic
 _REPORTED_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512_vnni", *BF16_FLAGS, "amx_tile", "amx_int8")
@@ -114,9 +115,9 @@ def choose_precision(requested: str = "auto", device: str | torch.device = "cpu"
     where = cpu_model() if torch.device(device).type == "cpu" else str(device)
     if requested == "bfloat16":
         if not native:
-            warnings.warn(f"precision='bfloat16' on {where}, which has no native bf16 units ({' / '.join(BF16_FLAGS)}): "
-                          "bfloat16 matrix products are emulated there and run ~10x slower than float32; "
-                          "use 'auto' or 'float32'", RuntimeWarning, stacklevel=2)
+            warnings.warn(f"precision='bfloat16' on {where}, which has no native bf16 units "
+                          f"({' / '.join(BF16_FLAGS)}): bfloat16 matrix products are emulated there and run ~10x "
+                          "slower than float32; use 'auto' or 'float32'", RuntimeWarning, stacklevel=2)
         return "bfloat16", "asked for" + ("" if native else " (no native bf16 units: slow here)")
     if not native:
         return "float32", f"auto: {where} has no native bf16 units"

@@ -115,7 +115,8 @@ def test_train_finishes_a_dataset_whose_generation_was_interrupted(tmp_path):
         load_dataset(data)
     recipe = _recipe()
     recipe.train(recipe.Config(method="rtg", interactions=200, eval_interval=200, learning_starts=100, eval_episodes=4,
-                               hidden="16", batch_size=16, buffer_size=500, dataset=str(data), out=str(tmp_path / "runs")))
+                               hidden="16", batch_size=16, buffer_size=500, dataset=str(data),
+                               out=str(tmp_path / "runs")))
     meta = json.loads((data / "metadata.json").read_text())
     assert meta["complete"] and meta["transitions"] >= 150
 
@@ -147,7 +148,8 @@ def test_a_truncated_or_altered_shard_is_refused_naming_the_file_and_loading_wri
 
 
 def test_metadata_of_another_task_or_action_mode_and_a_foreign_writer_are_refused(dataset, tmp_path):
-    with pytest.raises(ValueError, match=r"metadata.json: the dataset was generated for task 'gathering', not 'sorting'"):
+    foreign = r"metadata.json: the dataset was generated for task 'gathering', not 'sorting'"
+    with pytest.raises(ValueError, match=foreign):
         load_dataset(dataset, task="sorting")
     with pytest.raises(ValueError, match="discrete actions, not continuous"):
         load_dataset(dataset, action_mode="continuous")

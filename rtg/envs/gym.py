@@ -78,7 +78,7 @@ class PushGymEnv(gymnasium.Env):
         given = np.asarray(action) if discrete else np.asarray(action, dtype=self.action_space.dtype)
         if not self.action_space.contains(given):  # (a discrete action must be an integer: 3.7 is not 3)
             raise ValueError(f"action must lie in {self.action_space}, got {action!r}")
-        dtype = torch.int64 if isinstance(self.action_space, spaces.Discrete) else torch.float32
+        dtype = torch.int64 if discrete else torch.float32
         self._td["action"] = torch.as_tensor(np.asarray(action), dtype=dtype).reshape(self.env.action_spec.shape)
         out = self.env.step(self._td)["next"]
         self._td = out

@@ -21,8 +21,8 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.search.beam import GAP_TOLERANCE, beam_search, genuine
 from rtg.files import exclusive_lock
+from rtg.search.beam import GAP_TOLERANCE, beam_search, genuine
 from rtg.search.dataset import (finished_shards, load_dataset, read_metadata, read_round, write_metadata,
                                  write_shard)
 
@@ -61,8 +61,9 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         workers: rounds searched at once, each in its own single-threaded process (the small
             batched solves of a search use a second core poorly, so two workers on two cores
             nearly double the rate); one worker searches in this process where torch runs on
-            one thread here, and in a worker process otherwise. A worker's round that finishes beyond the dataset's last
-            round is kept on disk, outside the dataset, for a later, larger run.
+            one thread here, and in a worker process otherwise. A worker's round that finishes
+            beyond the dataset's last round is kept on disk, outside the dataset, for a later,
+            larger run.
 
     Raises:
         ValueError: if an argument is out of range, or ``out`` holds a dataset of another task,
