@@ -18,6 +18,8 @@ from rtg.search.dataset import finished_shards
 from tests.algos.test_train import _recipe
 
 ROOT = Path(__file__).resolve().parents[1]
+# one thread for torch and numba: a generation then searches in its own process, as its worker would
+ONE_THREAD = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
 GENERATION = dict(task="gathering", transitions=250, breadth=1, depth=2, pairs=1, seed=5)
 
 
@@ -28,9 +30,9 @@ def _command(script: str, **options) -> list[str]:
     return args
 
 
-def _kill_when(command: list[str], ready, timeout: float = 240.0) -> bool:
+def _kill_when(command: list[str], ready, timeout: float = 240.0, env: dict | None = None) -> bool:
     """Start ``command``, SIGKILL it as soon as ``ready()`` holds; True if it was killed, False if it ended first."""
-    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     start = time.monotonic()
     while process.poll() is None and time.monotonic() - start < timeout:
         if ready():
@@ -57,13 +59,13 @@ def test_generate_killed_mid_write_and_mid_round_resumes_to_the_uninterrupted_da
     command = _command("generate.py", out=out, **GENERATION)
     shards = out / "shards"
     writing = lambda: shards.is_dir() and any(p.name.endswith(".tmp") for p in shards.iterdir())  # noqa: E731
-    killed = [_kill_when(command, writing),  # a shard half written
-              _kill_when(command, lambda: len(finished_shards(out)) >= 2)]  # a round later, mid-search
+    killed = [_kill_when(command, writing, env=ONE_THREAD),  # a shard half written
+              _kill_when(command, lambda: len(finished_shards(out)) >= 2, env=ONE_THREAD)]  # a round later
     assert killed[1]  # the second kill point always comes before the end
     if not json.loads((out / "metadata.json").read_text())["complete"]:
         with pytest.raises(ValueError, match="unfinished"):  # a partial dataset is never used unknowingly
             load_dataset(out)
-    subprocess.run(command, cwd=ROOT, check=True, capture_output=True)
+    subprocess.run(command, cwd=ROOT, check=True, capture_output=True, env=ONE_THREAD)
     resumed = json.loads((out / "metadata.json").read_text())
     assert [r["round"] for r in resumed["rounds"]] == [r["round"] for r in reference["rounds"]]
     assert resumed["transitions"] == reference["transitions"] and resumed["complete"]
@@ -110,7 +112,8 @@ def test_a_folder_of_another_run_is_refused_naming_the_option_and_nothing_in_it_
 def test_train_finishes_a_dataset_whose_generation_was_interrupted(tmp_path):
     data = tmp_path / "data"
     options = dict(task="gathering", transitions=150, breadth=1, depth=1, pairs=1, seed=0)
-    assert _kill_when(_command("generate.py", out=data, **options), lambda: len(finished_shards(data)) >= 1)
+    assert _kill_when(_command("generate.py", out=data, **options), lambda: len(finished_shards(data)) >= 1,
+                      env=ONE_THREAD)
     with pytest.raises(ValueError, match="unfinished"):
         load_dataset(data)
     recipe = _recipe()

@@ -16,6 +16,7 @@ import os
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -60,8 +61,8 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         candidates: continuous only: sampled pushes per node.
         workers: rounds searched at once, each in its own single-threaded process (the small
             batched solves of a search use a second core poorly, so two workers on two cores
-            nearly double the rate); one worker searches in this process where torch runs on
-            one thread here, and in a worker process otherwise. A worker's round that finishes
+            nearly double the rate); one worker searches in this process where torch and numba
+            run on one thread here, and in a worker process otherwise. A worker's round that finishes
             beyond the dataset's last round is kept on disk, outside the dataset, for a later,
             larger run.
 
@@ -145,7 +146,7 @@ def _generate(out: Path, config: dict, transitions: int, workers: int, progress:
         return (r for r in itertools.count() if r not in rounds)
 
     save()
-    if workers == 1 and torch.get_num_threads() == 1:  # (else in a single-threaded worker: see _run_in_processes)
+    if workers == 1 and _single_threaded():  # (else in a single-threaded worker: see _run_in_processes)
         while held() < transitions:
             r = next(todo())
             bar.set_description(f"round {r}")
@@ -186,6 +187,13 @@ def _run_round(out: str, task: str, action_mode: str, seed: int, pairs: int, sea
     return entry
 
 
+def _single_threaded() -> bool:
+    """Whether this process computes as a worker does: torch and numba on one thread each (the
+    reverse simulator's compiled constraints come out differently, in the last bits, on two numba
+    threads than on one)."""
+    return torch.get_num_threads() == 1 and numba.get_num_threads() == 1
+
+
 @functools.cache
 def _env(task: str, seed: int, action_mode: str):
     return rtg.make_env(task, seed=seed, action_mode=action_mode)
@@ -215,9 +223,10 @@ def _run_in_processes(job: tuple, todo, workers: int, short, record, bar) -> Non
     round passed to ``record`` (in the order they finish); once the target is reached the rounds
     still running are stopped (their partial work is not kept).
 
-    A round's arithmetic depends on torch's thread count (multi-threaded BLAS kernels), so even
-    one worker runs in its own process unless this one is single-threaded already: switching a
-    process between thread counts (``torch.set_num_threads``) corrupts MKL's batched LU here.
+    A round's arithmetic depends on torch's and numba's thread counts (multi-threaded BLAS, the
+    compiled constraints), so even one worker runs in its own process unless this one is
+    single-threaded already: switching a process between thread counts (``torch.set_num_threads``)
+    corrupts MKL's batched LU here.
     """
     single = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
     saved = {k: os.environ.get(k) for k in single}
