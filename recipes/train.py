@@ -248,7 +248,8 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
             tqdm.write(f"{path}: the dataset's generation was interrupted; finishing it first")
             generate_dataset(path, transitions=meta["target_transitions"], **meta["config"])
         data = load_dataset(path, cfg.task, mode)
-        dataset_id = {k: read_metadata(path, cfg.task)[k] for k in ("config", "transitions", "rtg_version")}
+        meta = read_metadata(path, cfg.task)
+        dataset_id = {k: meta[k] for k in ("config", "transitions", "rtg_version")}
         if cfg.method == "random":  # the same amount of random-exploration data
             data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed, action_mode=mode)
         elif cfg.method == "bc":

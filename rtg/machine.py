@@ -13,6 +13,7 @@ import platform
 import time
 import warnings
 from functools import cache
+from pathlib import Path
 
 import torch
 
@@ -28,7 +29,7 @@ PRECISION_CHOICES = ("auto", "float32", "bfloat16")
 def _cpuinfo() -> dict[str, str]:
     """The first processor's block of ``/proc/cpuinfo`` (empty where there is none)."""
     try:
-        text = open("/proc/cpuinfo").read()
+        text = Path("/proc/cpuinfo").read_text()
     except OSError:
         return {}
     fields = {}
