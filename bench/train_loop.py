@@ -11,6 +11,10 @@ throughput measured here on the network's own layer shapes.
 
 Usage:
     python bench/train_loop.py [--interactions 6000] [--learners objects-log mlp-none]
+    python bench/train_loop.py --learners objects-log objects-log:num_envs=32,hidden=64
+
+A learner is a name of ``LEARNERS``, optionally followed by ``:option=value,...`` overrides of the
+recipe's options (``recipes/train.py --help``), so settings are compared side by side in one run.
 
 Writes bench/results/train_loop.json next to this file.
 """
@@ -18,6 +22,7 @@ Writes bench/results/train_loop.json next to this file.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import statistics
@@ -60,6 +65,22 @@ def linear_shapes(agent, observation: torch.Tensor) -> list[tuple[int, int, int]
     return shapes
 
 
+def learner_options(spec: str, config_type) -> dict:
+    """``name[:option=value,...]`` to the recipe options of ``LEARNERS[name]`` with the overrides applied."""
+    name, _, overrides = spec.partition(":")
+    if name not in LEARNERS:
+        raise ValueError(f"learner must be one of {tuple(LEARNERS)} (optionally ':option=value,...'), got {spec!r}")
+    options = dict(LEARNERS[name])
+    fields = {f.name: f.type for f in dataclasses.fields(config_type)}
+    for item in filter(None, overrides.split(",")):
+        key, _, value = item.partition("=")
+        if key not in fields:
+            raise ValueError(f"{key!r} in {spec!r} is not a recipe option; options: {sorted(fields)}")
+        kind = fields[key] if isinstance(fields[key], type) else eval(fields[key])  # noqa: S307 (field annotations)
+        options[key] = value if kind is str else kind(value)
+    return options
+
+
 def matmul_gflops(shapes: list[tuple[int, int, int]], repeats: int = 20) -> float:
     """float32 GFLOP/s of the forward products of ``shapes`` (median of ``repeats``), as torch reaches them here."""
     mats = [(torch.randn(r, i), torch.randn(i, o)) for r, i, o in shapes]
@@ -78,23 +99,27 @@ def main() -> None:
     parser.add_argument("--interactions", type=int, default=6000, help="interactions timed per learner")
     parser.add_argument("--learning-starts", type=int, default=1000)
     parser.add_argument("--budget", type=int, default=350_000, help="the run the costs are projected to")
-    parser.add_argument("--learners", nargs="+", choices=tuple(LEARNERS), default=list(LEARNERS))
+    parser.add_argument("--learners", nargs="+", default=list(LEARNERS),
+                        help=f"names of {tuple(LEARNERS)}, each optionally with ':option=value,...'")
     parser.add_argument("--dataset", type=Path, default=None, help="an RTG dataset (default: a small one, generated)")
     args = parser.parse_args()
     if args.interactions <= args.learning_starts or args.budget < args.interactions:
         parser.error("--interactions must exceed --learning-starts, and --budget be >= --interactions")
     recipe = _recipe()
+    try:
+        learners = {spec: learner_options(spec, recipe.Config) for spec in args.learners}
+    except ValueError as error:
+        parser.error(str(error))
     work = Path(tempfile.mkdtemp(prefix="train_loop_"))
     dataset = args.dataset or work / "data"
     if args.dataset is None:
         generate_dataset(dataset, "gathering", 3000, breadth=2, depth=8, pairs=4, progress=False, workers=2)
 
     rows = []
-    for name in args.learners:
-        options = LEARNERS[name]
+    for index, (name, options) in enumerate(learners.items()):
         cfg = recipe.Config(task="gathering", method="rtg", interactions=args.interactions,
                             learning_starts=args.learning_starts, eval_interval=args.interactions,
-                            dataset=str(dataset), out=str(work / name), precision="float32", **options)
+                            dataset=str(dataset), out=str(work / str(index)), precision="float32", **options)
         t0 = time.perf_counter()
         run = recipe.train(cfg)
         wall = time.perf_counter() - t0
@@ -107,7 +132,8 @@ def main() -> None:
         projected |= {p: seconds[p] / steps * full_steps for p in ("sample", "grad", "priority")}
         projected |= {p: seconds[p] * evaluations for p in ("eval", "checkpoint")}
         env = rtg.make_env("gathering", num_envs=cfg.batch_size, seed=0)
-        agent = make_dqn(env, 0.8, architecture=options["network"], value_transform=options["value_transform"])
+        agent = make_dqn(env, 0.8, num_cells=[int(h) for h in cfg.hidden.split(",")], architecture=cfg.network,
+                         value_transform=cfg.value_transform)
         shapes = linear_shapes(agent, env.reset()["observation"])
         gflop_step = FORWARDS_PER_STEP * sum(2 * r * i * o for r, i, o in shapes) / 1e9
         throughput = matmul_gflops(shapes)
@@ -119,10 +145,11 @@ def main() -> None:
                "grad_over_floor": projected["grad"] / floor, "evaluations_projected": evaluations}
         rows.append(row)
 
-    print(f"{'learner':>12} " + " ".join(f"{p:>10}" for p in recipe.PHASES) + f" {'total min':>10} "
+    wide = max(len(row["learner"]) for row in rows)
+    print(f"{'learner':>{wide}} " + " ".join(f"{p:>10}" for p in recipe.PHASES) + f" {'total min':>10} "
           f"{'GFLOP/step':>10} {'GFLOP/s':>8} {'floor min':>9} {'grad/floor':>10}")
     for row in rows:
-        print(f"{row['learner']:>12} " + " ".join(f"{row['projected_s'][p] / 60:>9.1f}m" for p in recipe.PHASES)
+        print(f"{row['learner']:>{wide}} " + " ".join(f"{row['projected_s'][p] / 60:>9.1f}m" for p in recipe.PHASES)
               + f" {row['projected_total_s'] / 60:>10.1f} {row['gflop_per_grad_step']:>10.2f} "
               f"{row['matmul_gflops']:>8.0f} {row['grad_floor_s'] / 60:>9.1f} {row['grad_over_floor']:>10.2f}")
     print(f"(minutes per {args.budget:,}-interaction run, projected from {args.interactions:,} timed interactions; "

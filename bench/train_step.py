@@ -5,12 +5,14 @@ What one iteration of ``recipes/train.py``'s inner loop costs apart from simulat
 (the paper's TD loss or ``--value-transform log``) and the priority write-back, for the paper's MLP
 ``[512, 512, 128]`` and the object network (``--network objects``), in float32 and with bfloat16 hidden
 layers (``--precision bfloat16``), and which of the two ``--precision auto`` picks on this machine
-(:func:`rtg.machine.choose_precision`; bf16 is fast only with native bf16 units). Both buffers hold random-policy
+(:func:`rtg.machine.choose_precision`; bf16 is fast only with native bf16 units). Each gradient step
+is timed twice: through the TorchRL loss module (``torchrl``) and through :class:`rtg.algos.q_step.QStep`
+(``qstep``, what the agents use), and the object network at each of ``--widths``. Both buffers hold random-policy
 Gathering transitions (the cost does not depend on what they hold). All configurations are timed
 interleaved, round by round, so that load drifts hit them alike; medians are reported.
 
 Usage:
-    python bench/train_step.py [--batch 512] [--rounds 40]
+    python bench/train_step.py [--batch 512] [--rounds 40] [--widths 128 64] [--precisions float32 bfloat16]
 
 Writes bench/results/train_step.json next to this file: one entry per CPU model, so that runs on
 different machines sit side by side instead of replacing each other.
@@ -19,6 +21,7 @@ different machines sit side by side instead of replacing each other.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import statistics
 import time
@@ -34,8 +37,8 @@ from rtg.machine import choose_precision, machine_info
 
 KEYS = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
         ("next", "terminated")]
-CONFIGS = [(net, vt, precision) for precision in ("float32", "bfloat16")
-           for net, vt in (("mlp", "none"), ("mlp", "log"), ("objects", "none"), ("objects", "log"))]
+PATHS = ("torchrl", "qstep")  # the loss module's forward, or QStep on the batch's tensors
+MLP = (512, 512, 128)  # Table 2
 
 
 def random_transitions(env, steps: int) -> TensorDict:
@@ -52,17 +55,25 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batch", type=int, default=512)
     parser.add_argument("--rounds", type=int, default=40)
+    parser.add_argument("--widths", type=int, nargs="+", default=[128, 64], help="object-network widths")
+    parser.add_argument("--precisions", nargs="+", choices=("float32", "bfloat16"), default=["float32", "bfloat16"])
     args = parser.parse_args()
-    if args.batch < 2 or args.rounds < 1:
-        parser.error("--batch must be >= 2 and --rounds >= 1")
+    if args.batch < 2 or args.rounds < 1 or min(args.widths) < 1:
+        parser.error("--batch must be >= 2, --rounds >= 1 and every --widths >= 1")
 
     env = rtg.make_env("gathering", num_envs=64, seed=0)
     data = random_transitions(env, 32)
     half = data.shape[0] // 2
     rb = MixedReplayBuffer(prioritized_buffer(half, data=data[:half]), prioritized_buffer(half, data=data[half:]),
                            0.5, batch_size=args.batch)
-    agents = {(net, vt, precision): make_dqn(env, 0.8, value_transform=vt, architecture=net, precision=precision)
-              for net, vt, precision in CONFIGS}
+    nets = [("mlp", MLP)] + [("objects", (w,)) for w in args.widths]
+    agents = {}
+    for precision in args.precisions:
+        for (net, cells), vt, path in itertools.product(nets, ("none", "log"), PATHS):
+            agent = make_dqn(env, 0.8, value_transform=vt, architecture=net, precision=precision, num_cells=cells)
+            if path == "torchrl":
+                agent.q_step = None  # (DQNAgent.update then runs the loss module)
+            agents[(net, cells[-1], vt, precision, path)] = agent
     times = {key: {"sample": [], "gradient": [], "priority": []} for key in agents}
     for r in range(args.rounds + 1):  # round 0 warms up
         for key, agent in agents.items():
@@ -79,24 +90,26 @@ def main() -> None:
 
     auto, reason = choose_precision("auto")
     rows = []
-    print(f"{'network':>8} {'loss':>5} {'precision':>9} {'sample ms':>10} {'grad ms':>8} {'prio ms':>8} "
-          f"{'total ms':>9} {'× mlp f32':>9}")
-    for (net, vt, precision), parts in times.items():
+    print(f"{'network':>8} {'width':>5} {'loss':>5} {'precision':>9} {'step':>7} {'sample ms':>10} {'grad ms':>8} "
+          f"{'prio ms':>8} {'total ms':>9} {'× torchrl':>9}")
+    for (net, width, vt, precision, path), parts in times.items():
         med = {part: statistics.median(v) for part, v in parts.items()}
-        total = sum(med.values())
-        rows.append({"network": net, "value_transform": vt, "precision": precision,
-                     **{f"{k}_ms": v for k, v in med.items()}, "total_ms": total})
-    mlp_total = {row["value_transform"]: row["total_ms"] for row in rows
-                 if row["network"] == "mlp" and row["precision"] == "float32"}
+        rows.append({"network": net, "width": width, "value_transform": vt, "precision": precision, "step": path,
+                     **{f"{k}_ms": v for k, v in med.items()}, "total_ms": sum(med.values())})
+    reference = {tuple(row[k] for k in ("network", "width", "value_transform", "precision")): row["gradient_ms"]
+                 for row in rows if row["step"] == "torchrl"}
     for row in rows:
-        row["ratio_to_mlp_float32"] = row["total_ms"] / mlp_total[row["value_transform"]]
-        print(f"{row['network']:>8} {row['value_transform']:>5} {row['precision']:>9} {row['sample_ms']:>10.2f} "
-              f"{row['gradient_ms']:>8.2f} {row['priority_ms']:>8.2f} {row['total_ms']:>9.2f} "
-              f"{row['ratio_to_mlp_float32']:>9.2f}")
+        row["gradient_over_torchrl"] = row["gradient_ms"] / reference[
+            tuple(row[k] for k in ("network", "width", "value_transform", "precision"))]
+        print(f"{row['network']:>8} {row['width']:>5} {row['value_transform']:>5} {row['precision']:>9} "
+              f"{row['step']:>7} {row['sample_ms']:>10.2f} {row['gradient_ms']:>8.2f} {row['priority_ms']:>8.2f} "
+              f"{row['total_ms']:>9.2f} {row['gradient_over_torchrl']:>9.2f}")
     print(f"--precision auto picks {auto} here ({reason})")
     out = Path(__file__).parent / "results" / "train_step.json"
     machine = machine_info()
-    run = {"command": f"python bench/train_step.py --batch {args.batch} --rounds {args.rounds}", "machine": machine,
+    command = (f"python bench/train_step.py --batch {args.batch} --rounds {args.rounds} --widths "
+               + " ".join(map(str, args.widths)) + " --precisions " + " ".join(args.precisions))
+    run = {"command": command, "machine": machine,
            "auto_precision": auto, "auto_precision_reason": reason, "rows": rows}
     kept = [m for m in _per_cpu(out) if m["machine"].get("cpu") != machine["cpu"]]
     out.write_text(json.dumps({"per_cpu": kept + [run]}, indent=1) + "\n")

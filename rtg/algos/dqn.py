@@ -20,6 +20,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, LossModule, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 
 from rtg.algos.networks import BFloat16Hidden, ObjectQNetwork
+from rtg.algos.q_step import RETURN_BOUND_KEY, QStep, log_value_target
 from rtg.envs.push_env import PushEnv
 
 __all__ = ["ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS",
@@ -31,7 +32,6 @@ __all__ = ["ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_B
 # bc, cql: offline on the RTG data (rtg.algos.offline); scripted: like rtg with push-home demonstrations
 # from p(s0) instead (a data ablation: rtg.algos.scripted_transitions)
 LOSS_FUNCTIONS = ("l2", "smooth_l1")
-RETURN_BOUND_KEY = "return_lower_bound"
 VALUE_TRANSFORMS = ("none", "log")
 ARCHITECTURES = ("mlp", "objects")
 PRECISIONS = ("float32", "bfloat16")
@@ -49,6 +49,7 @@ class DQNAgent:
     target_update: HardUpdate
     optimizer: torch.optim.Optimizer
     max_grad_norm: float = 0.0  # > 0: clip the gradient's global norm to this before each step
+    q_step: QStep | None = None  # the loss on plain tensors (DQN / DDQN); None: ``loss`` itself (CQL)
 
     @classmethod
     def assemble(cls, env: PushEnv, qnet: QValueActor, loss: LossModule, target_update: HardUpdate, lr: float,
@@ -58,8 +59,9 @@ class DQNAgent:
         exploration = EGreedyModule(env.action_spec_unbatched, eps_init=eps_init, eps_end=eps_end,
                                     annealing_num_steps=eps_steps)
         optimizer = torch.optim.Adam(loss.parameters(), lr=lr, fused=True)
+        q_step = QStep(loss) if type(loss) in (DQNLoss, LogValueDQNLoss) else None
         return cls(qnet, TensorDictSequential(qnet, exploration), exploration, loss, target_update, optimizer,
-                   float(max_grad_norm))
+                   float(max_grad_norm), q_step)
 
     @property
     def greedy(self) -> QValueActor:
@@ -68,15 +70,19 @@ class DQNAgent:
     def update(self, batch: TensorDict) -> float:
         """One gradient step on ``batch`` (the sum of the loss's ``loss*`` terms); writes
         ``batch["td_error"]`` as |δ| (for priorities)."""
-        out = self.loss(batch)
-        loss = sum(v for k, v in out.items() if k.startswith("loss"))
+        if self.q_step is not None:
+            loss, td_error = self.q_step(batch)
+        else:
+            out = self.loss(batch)
+            loss = sum(v for k, v in out.items() if k.startswith("loss"))
+            td_error = batch.get("td_error").detach().sqrt()  # the TorchRL losses write δ²
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.max_grad_norm > 0:
             torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.max_grad_norm)
         self.optimizer.step()
         self.target_update.step()
-        batch.set("td_error", batch.get("td_error").detach().sqrt())  # the TorchRL losses write δ²
+        batch.set("td_error", td_error.reshape(-1, 1))
         return float(loss.detach())
 
     def state_dict(self) -> dict:
@@ -134,12 +140,10 @@ class LogValueDQNLoss(DQNLoss):
                 greedy = self.value_network(nxt.clone(False))["action_value"].argmax(-1, keepdim=True)
             with self.target_value_network_params.to_module(self.value_network):
                 u_next = self.value_network(nxt.clone(False))["action_value"].gather(-1, greedy)[:, 0]
-            reward = tensordict["next", "reward"].reshape(-1)
-            alive = ~tensordict["next", "terminated"].reshape(-1)
-            q_target = reward + self.gamma * alive * u_next.exp()
-            if RETURN_BOUND_KEY in tensordict.keys():  # Q* >= a return known to be reachable
-                q_target = torch.maximum(q_target, tensordict[RETURN_BOUND_KEY].reshape(-1).to(q_target.dtype))
-            target = q_target.clamp_min(math.exp(self.log_floor)).log().clamp_max(self.log_ceiling)
+            bound = tensordict.get(RETURN_BOUND_KEY, None)
+            target = log_value_target(tensordict["next", "reward"].reshape(-1),
+                                      ~tensordict["next", "terminated"].reshape(-1), u_next, self.gamma,
+                                      self.log_floor, self.log_ceiling, None if bound is None else bound.reshape(-1))
         tensordict.set("td_error", (u - target).detach().pow(2)[:, None])
         loss = distance_loss(u, target, self.loss_function)
         weights = tensordict.get("priority_weight", None)

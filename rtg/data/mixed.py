@@ -125,7 +125,7 @@ class MixedReplayBuffer:
             key = getattr(rb, "priority_key", "td_error")
             if key not in data.keys(True):
                 raise KeyError(f"data has no {key!r} entry to update priorities from")
-            rb.update_tensordict_priority(data[rows])
+            rb.update_tensordict_priority(data.select("index", key)[rows])  # (only what the update reads)
 
     def state_dict(self) -> dict:
         return {"online": self.online.state_dict(), "offline": self.offline.state_dict(),
