@@ -63,8 +63,10 @@ RESET_POOL_METHODS = ("rtg", "random", "rtg_dr", "scripted")  # start half the e
 OFFLINE_METHODS = ("bc", "cql")  # never interact
 CHAIN_METHODS = ("rtg", "rtg_dr")  # replay the RTG dataset itself, whose rows chain to the goal
 PHASES = ("policy", "env", "extend", "sample", "grad", "priority", "eval", "checkpoint")  # timed, in order
-REPLAY_KEYS = ["observation", "state", "action", ("next", "observation"), ("next", "state"), ("next", "reward"),
-               ("next", "done"), ("next", "terminated"), ("next", "truncated")]
+# what the losses read from a replayed row (the states stay out: 72 floats a row that only the reset
+# pool, taken from the dataset itself, and the implicit-HER reward, taken before storing, need)
+REPLAY_KEYS = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+               ("next", "terminated")]
 
 
 @dataclass
@@ -325,10 +327,12 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
             lap("policy")
             out, td = env.step_and_maybe_reset(td)
             lap("env")
+            if cfg.method == "iher":  # (the implicit-HER reward, of the next state)
+                out = iher_rewards(env, out.select(*REPLAY_KEYS, ("next", "state")))
             stored = out.select(*REPLAY_KEYS)
             if cfg.return_bound:  # (no return known for the agent's own rows)
                 stored[RETURN_BOUND_KEY] = torch.zeros(cfg.num_envs)
-            rb.extend(iher_rewards(env, stored) if cfg.method == "iher" else stored)
+            rb.extend(stored)
             agent.exploration.step(cfg.num_envs)
             lap("extend")
             interactions += cfg.num_envs

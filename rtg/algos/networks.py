@@ -38,7 +38,6 @@ class ObjectQNetwork(nn.Module):
         if num_objects < 1 or width < 1 or features < 1:
             raise ValueError(f"num_objects, width and features must be >= 1, got {num_objects}, {width}, {features}")
         self.num_objects, self.features = num_objects, features
-        self.register_buffer("slots", torch.eye(num_objects))
         self.encoder = nn.Sequential(nn.Linear(features + num_objects, width), nn.ReLU(),
                                      nn.Linear(width, width), nn.ReLU())
         self.head = nn.Sequential(nn.Linear(3 * width, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU(),
@@ -54,8 +53,11 @@ class ObjectQNetwork(nn.Module):
     def hidden(self, observation: torch.Tensor) -> torch.Tensor:
         """``(..., N, width)`` features of each object's pushes, before the last layer."""
         objects = observation.unflatten(-1, (self.num_objects, self.features))
-        slots = self.slots.expand(*objects.shape[:-1], self.num_objects)
-        h = self.encoder(torch.cat([objects, slots], -1))  # (..., N, width)
+        # The encoder's first layer on [x_i, one-hot(i)] is W_x x_i + W_s[:, i] + b: slot i's column of W_s is
+        # a bias of its own, added instead of concatenating and multiplying one-hots.
+        embed = self.encoder[0]
+        first = F.linear(objects, embed.weight[:, :self.features], embed.bias) + embed.weight[:, self.features:].T
+        h = self.encoder[1:](first)  # (..., N, width)
         context = torch.cat([h.mean(-2), h.amax(-2)], -1)  # (..., 2 width): the whole scene
         # The head's first layer on [h_i, context] is W_h h_i + W_c context + b; the context term is
         # taken once per scene instead of once per object (1.4x faster forward + backward at N = 6).
