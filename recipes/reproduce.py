@@ -1,0 +1,249 @@
+"""Reproduce the paper's experiments with one command: runs declared as data, each run once, then plotted.
+
+    python recipes/reproduce.py --experiment main --jobs 2          # Figures 3-5: RTG vs DQN / DDQN, every task
+    python recipes/reproduce.py --experiment table1 --tasks gathering --seeds 0 1 2
+    python recipes/reproduce.py --experiment main --dry-run         # what would run, what is finished
+
+An experiment (``EXPERIMENTS``) is a list of runs: task, algorithm, method, learner and seed, each
+trained by ``recipes/train.py`` at the task's budget (Table 2: 350k interactions, ArtManip 400k)
+into ``<--out>/<learner>/<task>/<method>-<algo>/seed<k>/``. A run whose folder holds the same
+options (``run.json``), trained on the dataset on disk now, to its budget is finished and skipped;
+an unfinished one resumes from its checkpoint; a folder holding other options is reported and
+left alone. The RTG datasets the runs need are generated first (``recipes/generate.py``, the
+task's command of ``DATASETS``). ``--jobs`` runs train side by side, one thread each
+(``--threads``); one progress bar counts the interactions of all runs. A run that fails is
+reported with its log (``<--out>/logs/``) and the others go on. At the end each
+``<learner>/<task>/`` gets its curves and ``summary.csv`` (``recipes/plot.py``) and
+``<--out>/summary.md`` a table of final success, mean ± std over seeds, per task and method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).parent))
+from plot import METRICS, label  # noqa: E402  (the recipes beside this file)
+from train import DATA_METHODS, Config, differing_options, validate  # noqa: E402
+
+from rtg.search import read_metadata  # noqa: E402
+from rtg.search.dataset import is_complete  # noqa: E402
+
+RECIPES = Path(__file__).parent
+TASKS = ("gathering", "sorting", "artmanip")
+BUDGET = {"gathering": 350_000, "sorting": 350_000, "artmanip": 400_000}  # Table 2
+DATASETS = {  # the generation command of each task's RTG dataset (recipes/generate.py options)
+    "gathering": ["--transitions", "49144"],
+    "sorting": ["--transitions", "67793"],
+    "artmanip": ["--transitions", "89905", "--pairs", "2", "--patience", "2"],
+}
+LEARNERS = {  # recipe options of each learner, per algorithm ("best": log Q needs Double DQN)
+    "paper": {"ddqn": {}, "dqn": {}},  # Table 2: MLP [512, 512, 128], TD loss
+    "best": {"ddqn": {"value_transform": "log", "network": "objects", "hidden": "32"},
+             "dqn": {"network": "objects", "hidden": "32"}},
+}
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run of ``recipes/train.py``."""
+
+    learner: str  # a key of LEARNERS: the folder its runs share
+    task: str
+    algo: str  # "dqn" | "ddqn"
+    method: str  # recipes/train.py --method
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return self.method if self.method in ("bc", "cql") else f"{self.method}-{self.algo}"
+
+    def config(self, out: Path, interactions: int | None = None) -> Config:
+        learner = {} if self.method in ("bc", "cql") else LEARNERS[self.learner][self.algo]
+        return Config(task=self.task, algo=self.algo, method=self.method, seed=self.seed,
+                      interactions=interactions or BUDGET[self.task], dataset=f"data/{self.task}",
+                      out=str(out / self.learner), **learner)
+
+    def folder(self, out: Path) -> Path:
+        return out / self.learner / self.task / self.name / f"seed{self.seed}"
+
+
+def _runs(learner: str, algos_methods: list[tuple[str, str]], tasks, seeds) -> list[Run]:
+    return [Run(learner, task, algo, method, seed) for task in tasks for algo, method in algos_methods
+            for seed in seeds]
+
+
+EXPERIMENTS = {  # name: (what it is, the runs for given tasks and seeds)
+    "main": ("Figures 3-5: RTG-DDQN, RTG-DQN, DDQN and DQN with the project's best learner, and RTG-DDQN and "
+             "DDQN with the paper's Table 2 learner",
+             lambda tasks, seeds: _runs("best", [("ddqn", "rtg"), ("dqn", "rtg"), ("ddqn", "vanilla"),
+                                                 ("dqn", "vanilla")], tasks, seeds)
+             + _runs("paper", [("ddqn", "rtg"), ("ddqn", "vanilla")], tasks, seeds)),
+    "baselines": ("the baselines with the best learner: implicit HER, RCG, Backplay, random offline data, RTG with "
+                  "domain randomisation (App. D)",
+                  lambda tasks, seeds: _runs("best", [("ddqn", m) for m in ("iher", "rcg", "backplay", "random",
+                                                                            "rtg_dr")], tasks, seeds)),
+    "table1": ("Table 1: BC and CQL on the RTG data",
+               lambda tasks, seeds: _runs("best", [("ddqn", "bc"), ("ddqn", "cql")], tasks, seeds)),
+}
+
+
+def status(run: Run, out: Path, interactions: int | None = None) -> tuple[str, int]:
+    """``(state, budget reached)``: state is ``"todo"``, ``"unfinished"``, ``"finished"`` or
+    ``"conflict: ..."`` (the folder holds a run with other options, or one trained on another dataset)."""
+    cfg, folder = run.config(out, interactions), run.folder(out)
+    info = folder / "run.json"
+    if not info.exists():
+        return "todo", 0
+    differ = differing_options(json.loads(info.read_text())["config"], cfg)
+    if differ:
+        return f"conflict: {folder} holds other options ({'; '.join(differ)})", 0
+    log = folder / "metrics.jsonl"
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
+    reached = rows[-1].get("budget", rows[-1]["interactions"]) if rows else 0
+    if reached < cfg.interactions:
+        return "unfinished", reached
+    if cfg.method in DATA_METHODS:
+        import torch
+
+        trained_on = torch.load(folder / "checkpoint.pt", mmap=True, weights_only=False)["dataset"]
+        meta = read_metadata(Path(cfg.dataset), cfg.task)
+        if trained_on != {k: meta[k] for k in ("config", "transitions", "rtg_version")}:
+            return f"conflict: {folder} was trained on another dataset than {cfg.dataset} holds now", reached
+    return "finished", reached
+
+
+def one_thread_each(threads: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env.update({k: str(threads) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")})
+    return env
+
+
+def ensure_datasets(runs: list[Run], out: Path, workers: int) -> list[str]:
+    """Generate (or finish) every dataset the runs need; the tasks whose generation failed."""
+    failed = []
+    for task in sorted({r.task for r in runs if r.method in DATA_METHODS}):
+        path = Path(f"data/{task}")
+        if (path / "metadata.json").exists() and is_complete(read_metadata(path, task)):
+            continue
+        log = out / "logs" / f"generate-{task}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        tqdm.write(f"generating the {task} dataset into {path} (log: {log})")
+        cmd = [sys.executable, str(RECIPES / "generate.py"), "--task", task, "--out", str(path),
+               "--workers", str(workers), *DATASETS[task]]
+        with log.open("a") as f:
+            if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode:
+                failed.append(task)
+                tqdm.write(f"FAILED: generating {task}; see {log}")
+    return failed
+
+
+def summary_table(out: Path, runs: list[Run]) -> str:
+    """Markdown: final success rate (mean ± std over seeds) per learner, task and method."""
+    finals: dict[tuple[str, str, str], list[float]] = {}
+    for run in runs:
+        log = run.folder(out) / "metrics.jsonl"
+        if log.exists() and (lines := [line for line in log.read_text().splitlines() if line.strip()]):
+            finals.setdefault((run.learner, run.task, label(run.name)), []).append(
+                json.loads(lines[-1])["success_rate"])
+    table = ["| learner | task | method | seeds | final success |", "|---|---|---|---|---|"]
+    for (learner, task, method), values in sorted(finals.items()):
+        std = statistics.pstdev(values) if len(values) > 1 else 0.0
+        table.append(f"| {learner} | {task} | {method} | {len(values)} | "
+                     f"{100 * statistics.mean(values):.0f} ± {100 * std:.0f} % |")
+    return "\n".join(table) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--experiment", nargs="+", choices=tuple(EXPERIMENTS), default=["main"])
+    parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--jobs", type=int, default=2, help="training runs side by side")
+    parser.add_argument("--threads", type=int, default=1, help="torch / numba threads per run")
+    parser.add_argument("--out", type=Path, default=Path("results"))
+    parser.add_argument("--interactions", type=int, default=0,
+                        help="> 0: every run trains this many interactions instead of its task's budget (a smoke test)")
+    parser.add_argument("--dry-run", action="store_true", help="list the runs and their state; run nothing")
+    args = parser.parse_args()
+    if args.jobs < 1 or args.threads < 1 or args.interactions < 0 or min(args.seeds) < 0:
+        parser.error("--jobs and --threads must be >= 1, --interactions >= 0 and every --seeds >= 0")
+    interactions = args.interactions or None
+    runs = list(dict.fromkeys(r for name in args.experiment for r in EXPERIMENTS[name][1](args.tasks, args.seeds)))
+    for run in runs:
+        validate(run.config(args.out, interactions))
+
+    states = {run: status(run, args.out, interactions) for run in runs}
+    for run, (state, reached) in states.items():
+        tqdm.write(f"{run.learner:>6} {run.task:>9} {run.name:>14} seed {run.seed}: {state}"
+                   + (f" at {reached:,}" if state == "unfinished" else ""))
+    if args.dry_run:
+        return
+    failed = {r: f"generating the {r.task} dataset failed" for r in runs
+              if r.method in DATA_METHODS and r.task in ensure_datasets(runs, args.out, args.jobs)}
+    pending = [r for r in runs if states[r][0] in ("todo", "unfinished") and r not in failed]
+    failed |= {r: states[r][0] for r in runs if states[r][0].startswith("conflict")}
+    total = sum(r.config(args.out, interactions).interactions for r in runs)
+    done = {r: states[r][1] for r in runs}
+    bar = tqdm(total=total, initial=sum(done.values()), unit="it", dynamic_ncols=True)
+    running: dict[Run, subprocess.Popen] = {}
+    while pending or running:
+        while pending and len(running) < args.jobs:
+            run = pending.pop(0)
+            cfg = run.config(args.out, interactions)
+            argv = [sys.executable, str(RECIPES / "train.py")]
+            for f in dataclasses.fields(Config):
+                value = getattr(cfg, f.name)
+                if value != f.default:
+                    argv += [f"--{f.name.replace('_', '-')}"] + ([] if isinstance(value, bool) else [str(value)])
+            log = args.out / "logs" / run.learner / run.task / f"{run.name}-seed{run.seed}.log"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            with log.open("a") as f:
+                running[run] = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT,
+                                                env=one_thread_each(args.threads))
+        time.sleep(2.0)
+        for run, proc in list(running.items()):
+            reached = status(run, args.out, interactions)[1] if proc.poll() is not None else _reached(run, args.out)
+            bar.update(max(reached - done[run], 0))
+            done[run] = max(done[run], reached)
+            if proc.poll() is not None:
+                del running[run]
+                if proc.returncode:
+                    failed[run] = f"exit {proc.returncode}; see {args.out / 'logs' / run.learner / run.task}/" \
+                                  f"{run.name}-seed{run.seed}.log"
+                    tqdm.write(f"FAILED: {run.learner} {run.task} {run.name} seed {run.seed}: {failed[run]}")
+        bar.set_postfix(running=len(running), pending=len(pending), failed=len(failed))
+    bar.close()
+
+    for learner, task in sorted({(r.learner, r.task) for r in runs}):
+        folder = args.out / learner / task
+        if any(folder.glob("*/seed*/metrics.jsonl")):
+            for metric in METRICS:
+                subprocess.run([sys.executable, str(RECIPES / "plot.py"), "--runs", str(folder), "--metric", metric],
+                               check=False, stdout=subprocess.DEVNULL)
+    (args.out / "summary.md").write_text(summary_table(args.out, runs))
+    print(f"wrote {args.out / 'summary.md'}; {len(failed)} run(s) failed" + "".join(
+        f"\n  {r.learner} {r.task} {r.name} seed {r.seed}: {why}" for r, why in failed.items()))
+    if failed:
+        raise SystemExit(1)
+
+
+def _reached(run: Run, out: Path) -> int:
+    """The budget of a running run's last evaluation (its ``metrics.jsonl``), 0 before the first."""
+    log = run.folder(out) / "metrics.jsonl"
+    lines = [line for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
+    return json.loads(lines[-1]).get("budget", 0) if lines else 0
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,43 @@
+"""recipes/reproduce.py: runs what is missing, skips what is finished, reports conflicts and goes on."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from rtg.search import generate_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ["--experiment", "table1", "--tasks", "gathering", "--seeds", "0", "--interactions", "1200", "--jobs", "2"]
+
+
+def _reproduce(cwd: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "recipes" / "reproduce.py"), *SMOKE, *extra], cwd=cwd,
+                          capture_output=True, text=True, timeout=900)
+
+
+def test_reproduce_runs_once_skips_finished_runs_and_reports_conflicts(tmp_path):
+    generate_dataset(tmp_path / "data" / "gathering", "gathering", transitions=60, breadth=1, depth=1, pairs=1,
+                     progress=False)
+    first = _reproduce(tmp_path)
+    assert first.returncode == 0, first.stdout + first.stderr
+    runs = {name: tmp_path / "results" / "best" / "gathering" / name / "seed0" for name in ("bc", "cql")}
+    for folder in runs.values():
+        rows = (folder / "metrics.jsonl").read_text().splitlines()
+        assert json.loads(rows[-1])["budget"] >= 1200  # (the budget advances by num_envs)
+    summary = (tmp_path / "results" / "summary.md").read_text()
+    assert "| best | gathering | bc | 1 |" in summary and "| best | gathering | cql | 1 |" in summary
+    assert (tmp_path / "results" / "best" / "gathering" / "success_rate.png").exists()
+
+    stamp = {name: (folder / "metrics.jsonl").stat().st_mtime_ns for name, folder in runs.items()}
+    again = _reproduce(tmp_path, "--dry-run")
+    assert again.stdout.count(": finished") == 2, again.stdout
+    assert _reproduce(tmp_path).returncode == 0
+    assert stamp == {name: (folder / "metrics.jsonl").stat().st_mtime_ns for name, folder in runs.items()}
+
+    saved = json.loads((runs["bc"] / "run.json").read_text())
+    saved["config"]["lr"] = 1e-3  # now the folder holds a run with other options
+    (runs["bc"] / "run.json").write_text(json.dumps(saved))
+    conflict = _reproduce(tmp_path)
+    assert conflict.returncode == 1
+    assert "--lr 0.001" in conflict.stdout and "1 run(s) failed" in conflict.stdout
