@@ -6,7 +6,7 @@ observation, flags). Both are timed alternately, ``--repeats`` times each, and t
 compared as a ratio (target: env within 1.2× of bare).
 
 Usage:
-    python bench/env_step.py [--envs 64] [--repeats 15] [--tasks gathering sorting artmanip]
+    python bench/env_step.py [--envs 8 32 64] [--repeats 15] [--tasks gathering sorting artmanip]
 
 Writes bench/results/env_step.json next to this file.
 """
@@ -55,20 +55,21 @@ def measure(task: str, envs: int, repeats: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--envs", type=int, default=64)
+    parser.add_argument("--envs", type=int, nargs="+", default=[64], help="batch sizes (one row each)")
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--tasks", nargs="+", default=list(rtg.TASKS), choices=rtg.TASKS)
     args = parser.parse_args()
     rows = []
     print(f"{'task':>10} {'envs':>5} {'bare ms':>8} {'env ms':>8} {'ratio':>6}")
-    for task in args.tasks:
-        r = measure(task, args.envs, args.repeats)
+    for task, envs in ((t, n) for t in args.tasks for n in args.envs):
+        r = measure(task, envs, args.repeats)
         rows.append(r)
         print(f"{task:>10} {r['envs']:>5} {r['bare_ms_per_env_step']:>8.3f} {r['env_ms_per_env_step']:>8.3f} "
               f"{r['ratio']:>6.2f}", flush=True)
     out = Path(__file__).parent / "results" / "env_step.json"
     out.parent.mkdir(exist_ok=True)
-    out.write_text(json.dumps({"command": f"python bench/env_step.py --envs {args.envs} --repeats {args.repeats}",
+    command = f"python bench/env_step.py --envs {' '.join(map(str, args.envs))} --repeats {args.repeats}"
+    out.write_text(json.dumps({"command": command,
                                "machine": machine_info(), "results": rows}, indent=2))
     print(f"wrote {out}")
 

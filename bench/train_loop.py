@@ -11,7 +11,7 @@ throughput measured here on the network's own layer shapes.
 
 Usage:
     python bench/train_loop.py [--interactions 6000] [--learners objects-log mlp-none]
-    python bench/train_loop.py --learners objects-log objects-log:num_envs=32,hidden=64
+    python bench/train_loop.py --learners objects-log objects-log:num_envs=8,hidden=128
 
 A learner is a name of ``LEARNERS``, optionally followed by ``:option=value,...`` overrides of the
 recipe's options (``recipes/train.py --help``), so settings are compared side by side in one run.
@@ -39,7 +39,7 @@ from rtg.machine import machine_info
 from rtg.search import generate_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-LEARNERS = {"objects-log": {"network": "objects", "value_transform": "log"},  # the recommended learner
+LEARNERS = {"objects-log": {"network": "objects", "value_transform": "log", "hidden": "32"},  # the recommended learner
             "mlp-none": {"network": "mlp", "value_transform": "none"}}  # the paper's Table 2
 FORWARDS_PER_STEP = 5  # forward + backward (2 forwards' worth) on the batch, online and target forwards on next states
 

@@ -5,8 +5,9 @@
 1. generates a small RTG dataset by beam search backwards from goal states (``recipes/generate.py``),
 2. trains Double DQN with it (``--method rtg``) and without it (``--method vanilla``) for
    ``--interactions`` each (``recipes/train.py``; the paper trains for 350k), with the settings that
-   learn within this budget: log Q and the object network (``--value-transform log --network
-   objects``; the paper's MLP and TD loss need far more interactions, see results/README.md),
+   learn within this budget: log Q and the object network of width 32 (``--value-transform log
+   --network objects --hidden 32``; the paper's MLP and TD loss need far more interactions, see
+   results/README.md),
 3. plots both learning curves (``recipes/plot.py``) and renders one greedy episode of the RTG
    agent as a GIF.
 Takes a few minutes on two CPU cores; every step resumes if interrupted.
@@ -32,7 +33,7 @@ from rtg.search import generate_dataset
 sys.path.insert(0, str(Path(__file__).parent))
 from train import Config, train  # noqa: E402  (the training recipe beside this file)
 
-AGENT = {"value_transform": "log", "architecture": "objects"}  # make_dqn's names for train's two flags
+AGENT = {"value_transform": "log", "architecture": "objects", "num_cells": (32,)}  # make_dqn's names for train's flags
 
 
 def main() -> None:
@@ -56,7 +57,7 @@ def main() -> None:
         cfg = Config(task="gathering", algo="ddqn", method=method, seed=args.seed, interactions=args.interactions,
                      eval_interval=args.interactions // 4, eval_episodes=50, learning_starts=1000,
                      value_transform=AGENT["value_transform"], network=AGENT["architecture"],
-                     dataset=str(data), out=str(runs))
+                     hidden=",".join(map(str, AGENT["num_cells"])), dataset=str(data), out=str(runs))
         run = train(cfg)
         print(f"{method}-ddqn: {(run / 'metrics.csv').read_text().splitlines()[-1]}")
     subprocess.run([sys.executable, str(Path(__file__).parent / "plot.py"), "--runs", str(runs / "gathering")],

@@ -76,7 +76,7 @@ class Config:
     method: str = "rtg"  # see rtg.algos.METHODS
     seed: int = 0
     interactions: int = 350_000  # Table 2 (400k for ArtManip)
-    num_envs: int = 8
+    num_envs: int = 32  # (not in the paper) envs stepped at once; 4x fewer calls than 8 for the same interactions
     gamma: float = -1.0  # -1: Table 2's value for the task
     lr: float = 5e-5
     batch_size: int = 512

@@ -76,7 +76,7 @@ def test_train_killed_mid_checkpoint_between_evaluations_and_after_an_evaluation
     data = tmp_path / "data"
     generate_dataset(data, "gathering", transitions=50, breadth=1, depth=1, pairs=1, progress=False)
     options = dict(task="gathering", method="rtg", interactions=1600, eval_interval=400, learning_starts=200,
-                   eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, dataset=data)
+                   num_envs=8, eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, dataset=data)
     recipe = _recipe()
     reference = recipe.train(recipe.Config(**{**options, "dataset": str(data)}, out=str(tmp_path / "reference")))
     run = tmp_path / "killed" / "gathering" / "rtg-ddqn" / "seed0"

@@ -111,7 +111,7 @@ def test_evaluate_counts_success_at_the_first_step():
 
 def _run(recipe, out, method, interactions, dataset=None, stop_after=0, algo="ddqn", **options):
     cfg = recipe.Config(method=method, algo=algo, interactions=interactions, eval_interval=400, learning_starts=200,
-                        eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, out=str(out),
+                        num_envs=8, eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, out=str(out),
                         dataset_transitions=64, dataset=str(dataset or ""), stop_after=stop_after, **options)
     return recipe.train(cfg)
 
