@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -108,19 +109,23 @@ def status(run: Run, out: Path, interactions: int | None = None) -> tuple[str, i
     differ = differing_options(json.loads(info.read_text())["config"], cfg)
     if differ:
         return f"conflict: {folder} holds other options ({'; '.join(differ)})", 0
-    log = folder / "metrics.jsonl"
-    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
-    reached = rows[-1].get("budget", rows[-1]["interactions"]) if rows else 0
+    last = last_row(folder)
+    reached = last.get("budget", last.get("interactions", 0))
     if reached < cfg.interactions:
         return "unfinished", reached
     if cfg.method in DATA_METHODS:
-        import torch
-
         trained_on = torch.load(folder / "checkpoint.pt", mmap=True, weights_only=False)["dataset"]
         meta = read_metadata(Path(cfg.dataset), cfg.task)
         if trained_on != {k: meta[k] for k in ("config", "transitions", "rtg_version")}:
             return f"conflict: {folder} was trained on another dataset than {cfg.dataset} holds now", reached
     return "finished", reached
+
+
+def last_row(folder: Path) -> dict:
+    """The last evaluation row of the run in ``folder`` (its ``metrics.jsonl``); ``{}`` before the first."""
+    log = folder / "metrics.jsonl"
+    lines = [line for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
+    return json.loads(lines[-1]) if lines else {}
 
 
 def one_thread_each(threads: int) -> dict[str, str]:
@@ -152,10 +157,8 @@ def summary_table(out: Path, runs: list[Run]) -> str:
     """Markdown: final success rate (mean ± std over seeds) per learner, task and method."""
     finals: dict[tuple[str, str, str], list[float]] = {}
     for run in runs:
-        log = run.folder(out) / "metrics.jsonl"
-        if log.exists() and (lines := [line for line in log.read_text().splitlines() if line.strip()]):
-            finals.setdefault((run.learner, run.task, label(run.name)), []).append(
-                json.loads(lines[-1])["success_rate"])
+        if last := last_row(run.folder(out)):
+            finals.setdefault((run.learner, run.task, label(run.name)), []).append(last["success_rate"])
     table = ["| learner | task | method | seeds | final success |", "|---|---|---|---|---|"]
     for (learner, task, method), values in sorted(finals.items()):
         std = statistics.pstdev(values) if len(values) > 1 else 0.0
@@ -213,7 +216,7 @@ def main() -> None:
                                                 env=one_thread_each(args.threads))
         time.sleep(2.0)
         for run, proc in list(running.items()):
-            reached = status(run, args.out, interactions)[1] if proc.poll() is not None else _reached(run, args.out)
+            reached = last_row(run.folder(args.out)).get("budget", 0)
             bar.update(max(reached - done[run], 0))
             done[run] = max(done[run], reached)
             if proc.poll() is not None:
@@ -236,13 +239,6 @@ def main() -> None:
         f"\n  {r.learner} {r.task} {r.name} seed {r.seed}: {why}" for r, why in failed.items()))
     if failed:
         raise SystemExit(1)
-
-
-def _reached(run: Run, out: Path) -> int:
-    """The budget of a running run's last evaluation (its ``metrics.jsonl``), 0 before the first."""
-    log = run.folder(out) / "metrics.jsonl"
-    lines = [line for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
-    return json.loads(lines[-1]).get("budget", 0) if lines else 0
 
 
 if __name__ == "__main__":

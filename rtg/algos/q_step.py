@@ -2,8 +2,8 @@
 
 :class:`torchrl.objectives.DQNLoss` (and :class:`~rtg.algos.dqn.LogValueDQNLoss`) run the Q network
 three times per batch, each call inside a parameter swap (``to_module``) and a TensorDict module
-that writes actions and chosen values back; with ``step_mdp``, clones and key lookups that is
-about 10 ms of Python per gradient step here, more than the matrix products of a narrow network.
+that writes actions and chosen values back; with ``step_mdp``, clones and key lookups that Python
+work outweighs the matrix products of a narrow network (``bench/train_step.py`` times both paths).
 :class:`QStep` computes the same loss, TD errors and gradients from the same parameters: the
 online network is the loss's own module (its parameters are the loss's), and the target network is
 a copy of it whose tensors are bound, once, to the loss's target parameters, so TorchRL's
