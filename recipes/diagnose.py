@@ -1,7 +1,7 @@
 """What a trained Q network knows: where its greedy policy fails, whether its best push of each
 object points home, and how well it satisfies the Bellman equation on the RTG dataset.
 
-    python recipes/diagnose.py results/gathering/rtg-ddqn/seed1/checkpoint.pt
+    python recipes/diagnose.py results/best/gathering/rtg-ddqn/seed0/checkpoint.pt
 
 For a checkpoint of ``recipes/train.py`` (DQN / DDQN, a task with one goal disc per object label):
 

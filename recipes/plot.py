@@ -1,9 +1,10 @@
 """Learning curves (mean ± std over seeds) and a summary table from training logs.
 
-    python recipes/plot.py --runs results/gathering [--metric success_rate]
+    python recipes/plot.py --runs results/best/gathering [--metric success_rate]
 
 Reads every ``<runs>/<method>-<algo>/seed*/metrics.jsonl`` written by ``recipes/train.py``; writes
-``<runs>/<metric>.png`` (one curve per method, the band is ± one std over seeds) and
+``<runs>/<metric>.png`` (one curve per method, the band is ± one std over seeds; dashed where only some
+seeds have reached the budget) and
 ``<runs>/summary.csv`` (one row per run: method, seed, env interactions, gradient steps, final
 success rate, episode length and return, and the CPU and precision the run's ``run.json``
 records, ``unrecorded`` for runs from before it). The x axis is the run's budget in interactions: for the
@@ -25,7 +26,7 @@ METRICS = ("success_rate", "episode_length", "return")
 
 def budget(row: dict) -> int:
     """The row's x coordinate (logs written before the budget column have only ``interactions``)."""
-    return row.get("budget", row["interactions"])
+    return row["budget"] if "budget" in row else row["interactions"]
 
 
 def label(run_dir: str) -> str:
@@ -58,45 +59,65 @@ def machine(run: Path) -> tuple[str, str]:
     return f"{cpu['cpu']} ({', '.join(flags)})", saved["precision"]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--runs", type=Path, default=Path("results/gathering"))
-    parser.add_argument("--metric", choices=METRICS, default="success_rate")
-    args = parser.parse_args()
-    runs, folders = read_runs(args.runs)
-    if not runs:
-        parser.error(f"no metrics.jsonl under {args.runs}/<method>-<algo>/seed*/")
+def curve(seeds: dict[int, list[dict]], metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(budgets, mean, std, seeds counted)`` of ``metric`` over the seeds that reached each budget."""
+    steps = sorted(set().union(*(map(budget, rows) for rows in seeds.values())))
+    values = [[r[metric] for rows in seeds.values() for r in rows if budget(r) == s] for s in steps]
+    return (np.array(steps), np.array([np.mean(v) for v in values]), np.array([np.std(v) for v in values]),
+            np.array([len(v) for v in values]))
 
+
+def draw(panels: dict[str, dict[str, dict[int, list[dict]]]], metric: str, path: Path) -> None:
+    """One panel per title (a task), one curve per label: the mean over seeds with a ± std band, solid
+    where every seed reached the budget and dashed beyond, where only some have (the legend says how far)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for method, seeds in sorted(runs.items()):
-        steps = sorted(set.intersection(*(set(map(budget, rows)) for rows in seeds.values())))
-        values = np.array([[next(r[args.metric] for r in rows if budget(r) == s) for s in steps]
-                           for rows in seeds.values()])
-        mean, std = values.mean(0), values.std(0)
-        ax.plot(steps, mean, label=f"{method} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
-    ax.set_xlabel("environment interactions (offline methods: gradient steps × train frequency)")
-    ax.set_ylabel(args.metric.replace("_", " "))
-    ax.set_title(args.runs.name)
-    ax.grid(alpha=0.3)
-    ax.legend()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    for ax, (title, runs) in zip(axes[0], panels.items(), strict=True):
+        for name, seeds in sorted(runs.items()):
+            x, mean, std, n = curve(seeds, metric)
+            full = n == len(seeds)
+            last = int(np.flatnonzero(full)[-1]) if full.any() else 0
+            extra = "" if full.all() else f", all to {x[last]:,}"
+            (line,) = ax.plot(x[:last + 1], mean[:last + 1], label=f"{name} ({len(seeds)} seed"
+                              f"{'s' if len(seeds) > 1 else ''}{extra})")
+            ax.plot(x[last:], mean[last:], color=line.get_color(), linestyle="--")
+            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        ax.set_title(title)
+        ax.set_xlabel("environment interactions")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    axes[0][0].set_ylabel(metric.replace("_", " "))
     fig.tight_layout()
-    out = args.runs / f"{args.metric}.png"
-    fig.savefig(out, dpi=120)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
+
+SUMMARY_COLUMNS = ["method", "seed", "interactions", "grad_steps", *METRICS, "cpu", "precision"]
+
+
+def summary_rows(runs: dict[str, dict[int, list[dict]]], folders: dict[tuple[str, int], Path]) -> list[list]:
+    """One row per run (``SUMMARY_COLUMNS``): its last evaluation and the machine it ran on."""
+    return [[method, seed, rows[-1]["interactions"], rows[-1]["grad_steps"], *(rows[-1][m] for m in METRICS),
+             *machine(folders[method, seed])]
+            for method, seeds in sorted(runs.items()) for seed, rows in sorted(seeds.items())]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--runs", type=Path, default=Path("results/best/gathering"))
+    parser.add_argument("--metric", choices=METRICS, default="success_rate")
+    args = parser.parse_args()
+    runs, folders = read_runs(args.runs)
+    if not runs:
+        parser.error(f"no metrics.jsonl under {args.runs}/<method>-<algo>/seed*/")
+    out = args.runs / f"{args.metric}.png"
+    draw({args.runs.name: runs}, args.metric, out)
     with (args.runs / "summary.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["method", "seed", "interactions", "grad_steps", *METRICS, "cpu", "precision"])
-        for method, seeds in sorted(runs.items()):
-            for seed, rows in sorted(seeds.items()):
-                last, folder = rows[-1], folders[method, seed]
-                w.writerow([method, seed, last["interactions"], last["grad_steps"], *(last[m] for m in METRICS),
-                            *machine(folder)])
+        csv.writer(f).writerows([SUMMARY_COLUMNS, *summary_rows(runs, folders)])
     print(f"wrote {out} and {args.runs / 'summary.csv'}")
 
 

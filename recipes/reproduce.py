@@ -6,20 +6,24 @@
 
 An experiment (``EXPERIMENTS``) is a list of runs: task, algorithm, method, learner and seed, each
 trained by ``recipes/train.py`` at the task's budget (Table 2: 350k interactions, ArtManip 400k)
-into ``<--out>/<learner>/<task>/<method>-<algo>/seed<k>/``. A run whose folder holds the same
-options (``run.json``), trained on the dataset on disk now, to its budget is finished and skipped;
-an unfinished one resumes from its checkpoint; a folder holding other options is reported and
-left alone. The RTG datasets the runs need are generated first (``recipes/generate.py``, the
-task's command of ``DATASETS``). ``--jobs`` runs train side by side, one thread each
-(``--threads``); one progress bar counts the interactions of all runs. A run that fails is
-reported with its log (``<--out>/logs/``) and the others go on. At the end each
-``<learner>/<task>/`` gets its curves and ``summary.csv`` (``recipes/plot.py``) and
-``<--out>/summary.md`` a table of final success, mean ± std over seeds, per task and method.
+into ``<--out>/<learner>/<task>/<method>-<algo>/seed<k>/``; ``--methods`` and ``--learners`` pick
+some of its rows. A run whose folder holds the same options (``run.json``), trained on the dataset
+on disk now (where its checkpoint is there to tell), to its budget is finished and skipped; an
+unfinished one resumes from its checkpoint; a folder holding other options is reported and left
+alone. Before starting, it prints what the pending runs cost at the rates the runs on disk
+measured. The RTG datasets the runs need are generated first (``recipes/generate.py``, the task's
+command of ``DATASETS``). ``--jobs`` runs train side by side, one thread each (``--threads``); one
+progress bar counts the interactions of all runs. A run that fails is reported with its log
+(``<--out>/logs/``) and the others go on. At the end it writes the figures, a panel per task
+(``<--out>/figures/<metric>.png``), each task's ``<--out>/<task>/summary.csv`` (a row per run) and
+``<--out>/summary.md``: per experiment, final success as mean ± std over seeds, a row per method
+and learner, a column per task.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import json
 import os
@@ -34,7 +38,7 @@ import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
-from plot import METRICS, label  # noqa: E402  (the recipes beside this file)
+from plot import METRICS, SUMMARY_COLUMNS, draw, label, read_runs, summary_rows  # noqa: E402  (the recipes beside)
 from train import DATA_METHODS, Config, differing_options, validate  # noqa: E402
 
 from rtg.search import read_metadata  # noqa: E402
@@ -113,7 +117,7 @@ def status(run: Run, out: Path, interactions: int | None = None) -> tuple[str, i
     reached = last.get("budget", last.get("interactions", 0))
     if reached < cfg.interactions:
         return "unfinished", reached
-    if cfg.method in DATA_METHODS:
+    if cfg.method in DATA_METHODS and (folder / "checkpoint.pt").exists():  # (a committed run has none to check)
         trained_on = torch.load(folder / "checkpoint.pt", mmap=True, weights_only=False)["dataset"]
         meta = read_metadata(Path(cfg.dataset), cfg.task)
         if trained_on != {k: meta[k] for k in ("config", "transitions", "rtg_version")}:
@@ -153,18 +157,86 @@ def ensure_datasets(runs: list[Run], out: Path, workers: int) -> list[str]:
     return failed
 
 
-def summary_table(out: Path, runs: list[Run]) -> str:
-    """Markdown: final success rate (mean ± std over seeds) per learner, task and method."""
-    finals: dict[tuple[str, str, str], list[float]] = {}
+def seconds_per_interaction(run: Run, out: Path) -> float | None:
+    """Measured cost of one interaction of ``run``: the runs on disk of the same task and learner (else of the
+    learner on any task), each timed by its logged time split at its last evaluation; ``None`` without any."""
+    def rate(rows_of: list[dict]) -> list[float]:
+        return [sum(v for k, v in r.items() if k.startswith("time_")) / r["budget"] for r in rows_of if r]
+    same_task = rate([last_row(f) for f in (out / run.learner / run.task).glob("*/seed*")])
+    any_task = rate([last_row(f) for f in (out / run.learner).glob("*/*/seed*")])
+    measured = same_task or any_task
+    return statistics.median(measured) if measured else None
+
+
+def plan(runs: list[Run], states: dict, out: Path, jobs: int, interactions: int | None) -> str:
+    """What the pending runs cost, from the rates measured on disk (``seconds_per_interaction``)."""
+    left = [(r, r.config(out, interactions).interactions - states[r][1]) for r in runs
+            if states[r][0] in ("todo", "unfinished")]
+    rated = [(n, seconds_per_interaction(r, out)) for r, n in left]
+    known = sum(n * s for n, s in rated if s is not None)
+    unknown = sum(1 for _, s in rated if s is None)
+    return (f"{len(left)} run(s) to train, {sum(n for _, n in left):,} interactions: {known / 3600:.1f} h of measured "
+            f"run time, about {known / 3600 / max(min(jobs, len(left)), 1):.1f} h wall at --jobs {jobs}"
+            + (f", plus {unknown} run(s) with no measured rate for their learner yet" if unknown else ""))
+
+
+def table(out: Path, runs: list[Run], budget: dict[str, int]) -> str:
+    """Markdown: final success rate (mean ± std over the seeds at their budget), a row per method and learner,
+    a column per task; runs still short of their budget are counted beside."""
+    tasks = sorted({r.task for r in runs}, key=TASKS.index)
+    cells: dict[tuple[str, str], dict[str, list]] = {}
     for run in runs:
-        if last := last_row(run.folder(out)):
-            finals.setdefault((run.learner, run.task, label(run.name)), []).append(last["success_rate"])
-    table = ["| learner | task | method | seeds | final success |", "|---|---|---|---|---|"]
-    for (learner, task, method), values in sorted(finals.items()):
-        std = statistics.pstdev(values) if len(values) > 1 else 0.0
-        table.append(f"| {learner} | {task} | {method} | {len(values)} | "
-                     f"{100 * statistics.mean(values):.0f} ± {100 * std:.0f} % |")
-    return "\n".join(table) + "\n"
+        last = last_row(run.folder(out))
+        cell = cells.setdefault((f"{label(run.name)} ({run.learner})", run.task), {"final": [], "short": []})
+        if last.get("budget", 0) >= budget[run.task]:
+            cell["final"].append(last["success_rate"])
+        elif last:
+            cell["short"].append(last["budget"])
+
+    def text(cell: dict | None) -> str:
+        if not cell or not (cell["final"] or cell["short"]):
+            return "–"
+        final, short = cell["final"], cell["short"]
+        mean = f"{100 * statistics.mean(final):.0f} ± {100 * statistics.pstdev(final):.0f} % ({len(final)})" \
+            if final else ""
+        return ", ".join(filter(None, [mean, f"{len(short)} short (at {min(short):,})" if short else ""]))
+
+    rows = sorted({name for name, _ in cells})
+    lines = ["| method (learner) | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
+    lines += [f"| {name} | " + " | ".join(text(cells.get((name, t))) for t in tasks) + " |" for name in rows]
+    return "\n".join(lines) + "\n"
+
+
+def write_results(out: Path, runs: list[Run], experiments: list[str], interactions: int | None) -> None:
+    """The figures (a panel per task, ``<out>/figures/<metric>.png``), each task's ``summary.csv`` and
+    ``<out>/summary.md``: one table of final success per experiment."""
+    tasks = sorted({r.task for r in runs}, key=TASKS.index)
+    panels: dict[str, dict] = {}
+    for task in tasks:
+        panels[task], rows = {}, []
+        for learner in sorted({r.learner for r in runs if r.task == task}):
+            found, folders = read_runs(out / learner / task)
+            panels[task] |= {f"{name} ({learner})": seeds for name, seeds in found.items()}
+            rows += [[learner, *row] for row in summary_rows(found, folders)]
+        if rows:
+            (out / task).mkdir(parents=True, exist_ok=True)
+            with (out / task / "summary.csv").open("w", newline="") as f:
+                csv.writer(f).writerows([["learner", *SUMMARY_COLUMNS], *rows])
+    panels = {task: found for task, found in panels.items() if found}
+    out.mkdir(parents=True, exist_ok=True)
+    if panels:
+        (out / "figures").mkdir(exist_ok=True)
+        for metric in METRICS:
+            draw(panels, metric, out / "figures" / f"{metric}.png")
+    budget = {t: interactions or BUDGET[t] for t in tasks}
+    seeds = sorted({r.seed for r in runs})
+    sections = []
+    for name in experiments:
+        declared = set(EXPERIMENTS[name][1](tasks, seeds))
+        sections.append(f"## {name}: {EXPERIMENTS[name][0]}\n\nFinal success, mean ± std over the seeds at the "
+                        f"budget ({', '.join(f'{t} {b:,}' for t, b in budget.items())} interactions; seeds in "
+                        f"brackets).\n\n" + table(out, [r for r in runs if r in declared], budget))
+    (out / "summary.md").write_text("\n".join(sections))
 
 
 def main() -> None:
@@ -172,6 +244,9 @@ def main() -> None:
     parser.add_argument("--experiment", nargs="+", choices=tuple(EXPERIMENTS), default=["main"])
     parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--methods", nargs="+", metavar="NAME",
+                        help="only the runs of these methods, named as their folders (e.g. rtg-ddqn vanilla-ddqn bc)")
+    parser.add_argument("--learners", nargs="+", choices=tuple(LEARNERS), help="only the runs of these learners")
     parser.add_argument("--jobs", type=int, default=2, help="training runs side by side")
     parser.add_argument("--threads", type=int, default=1, help="torch / numba threads per run")
     parser.add_argument("--out", type=Path, default=Path("results"))
@@ -183,6 +258,12 @@ def main() -> None:
         parser.error("--jobs and --threads must be >= 1, --interactions >= 0 and every --seeds >= 0")
     interactions = args.interactions or None
     runs = list(dict.fromkeys(r for name in args.experiment for r in EXPERIMENTS[name][1](args.tasks, args.seeds)))
+    names = {r.name for r in runs}
+    if args.methods and not set(args.methods) <= names:
+        parser.error(f"--methods: {sorted(set(args.methods) - names)} not in these experiments; "
+                     f"allowed: {sorted(names)}")
+    runs = [r for r in runs if (not args.methods or r.name in args.methods)
+            and (not args.learners or r.learner in args.learners)]
     for run in runs:
         validate(run.config(args.out, interactions))
 
@@ -190,6 +271,7 @@ def main() -> None:
     for run, (state, reached) in states.items():
         tqdm.write(f"{run.learner:>6} {run.task:>9} {run.name:>14} seed {run.seed}: {state}"
                    + (f" at {reached:,}" if state == "unfinished" else ""))
+    tqdm.write(plan(runs, states, args.out, args.jobs, interactions))
     if args.dry_run:
         return
     failed = {r: f"generating the {r.task} dataset failed" for r in runs
@@ -228,13 +310,7 @@ def main() -> None:
         bar.set_postfix(running=len(running), pending=len(pending), failed=len(failed))
     bar.close()
 
-    for learner, task in sorted({(r.learner, r.task) for r in runs}):
-        folder = args.out / learner / task
-        if any(folder.glob("*/seed*/metrics.jsonl")):
-            for metric in METRICS:
-                subprocess.run([sys.executable, str(RECIPES / "plot.py"), "--runs", str(folder), "--metric", metric],
-                               check=False, stdout=subprocess.DEVNULL)
-    (args.out / "summary.md").write_text(summary_table(args.out, runs))
+    write_results(args.out, runs, args.experiment, interactions)
     print(f"wrote {args.out / 'summary.md'}; {len(failed)} run(s) failed" + "".join(
         f"\n  {r.learner} {r.task} {r.name} seed {r.seed}: {why}" for r, why in failed.items()))
     if failed:

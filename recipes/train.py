@@ -177,10 +177,11 @@ def validate(cfg: Config) -> None:
 
 def differing_options(saved: dict, cfg: Config) -> list[str]:
     """The options in which a saved run's config differs from ``cfg`` (options added since take their
-    defaults; ``stop_after`` may differ)."""
+    defaults). What does not change what is learned may differ: where the run stops (``stop_after``),
+    where its folder is (``out``: a run moved elsewhere resumes) and whether it reports to wandb."""
     saved = dataclasses.asdict(Config()) | saved
     return [f"--{k.replace('_', '-')} {saved[k]!r} (now {v!r})" for k, v in dataclasses.asdict(cfg).items()
-            if k != "stop_after" and saved.get(k) != v]
+            if k not in ("stop_after", "out", "wandb") and saved.get(k) != v]
 
 
 def train(cfg: Config) -> Path:
