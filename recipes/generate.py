@@ -11,6 +11,8 @@ extends it). Writes under ``--out``: ``metadata.json`` (config, counts, statisti
 ``--action-mode continuous`` generates data for the TD3 variant: each node is expanded into
 ``--candidates`` sampled pushes (x, y, Δx, Δy) instead of the 48 discrete actions. ``--workers 2``
 searches two rounds at once, one single-threaded process each (what a 2-core machine does best).
+``--backend ray`` makes each round a Ray task instead: on a local Ray of ``--num-cpus`` CPUs, or on
+the cluster at ``--address`` (after ``ray start --head`` there); the dataset is the same.
 ArtManip's chain shots are focused on the candidates that start closer to the target
 (``--focus-shots``, the default), which leaves fewer genuine predecessors per node; with
 ``--workers 2 --pairs 2 --patience 2`` the paper's 89,905 transitions took 13:53 here, closing a
@@ -26,7 +28,7 @@ from pathlib import Path
 import rtg
 from rtg.search import load_dataset
 from rtg.search.figures import chain, save_chain, save_gap_histogram
-from rtg.search.generate import generate_dataset, summary_table
+from rtg.search.generate import GENERATION_BACKENDS, generate_dataset, summary_table
 
 
 def main() -> None:
@@ -47,6 +49,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=default["seed"])
     parser.add_argument("--workers", type=int, default=default["workers"],
                         help="rounds searched at once, one single-threaded process each (2 on this 2-core machine)")
+    parser.add_argument("--backend", choices=GENERATION_BACKENDS, default="processes",
+                        help="ray: each round a Ray task (pip install -e '.[ray]')")
+    parser.add_argument("--address", help="ray: the cluster to run on (e.g. auto, or host:6379); default a local Ray")
+    parser.add_argument("--num-cpus", type=int,
+                        help="ray: rounds at once (default: --workers on a local Ray, every CPU of a cluster)")
     parser.add_argument("--action-mode", choices=rtg.envs.ACTION_MODES, default=default["action_mode"])
     parser.add_argument("--candidates", type=int, default=default["candidates"],
                         help="continuous: sampled pushes per node")
@@ -56,11 +63,22 @@ def main() -> None:
     parser.add_argument("--focus-shots", action=argparse.BooleanOptionalAction, default=default["focus_shots"],
                         help="hinged scenes: the full chain shot only for candidates that start closer to the target")
     args = parser.parse_args()
+    workers = args.workers
+    if args.backend == "ray":
+        from rtg.distributed import connect
+
+        if args.num_cpus is not None and args.num_cpus < 1:
+            parser.error(f"--num-cpus must be >= 1, got {args.num_cpus}")
+        cpus = connect(args.address, args.num_cpus or (None if args.address else workers))
+        workers = args.num_cpus or cpus
+    elif args.address or args.num_cpus:
+        parser.error("--address and --num-cpus need --backend ray")
     try:
         meta = generate_dataset(args.out, args.task, args.transitions, args.breadth, args.depth, args.min_improvement,
-                                args.gap_tolerance, args.pairs, args.seed, patience=args.patience, workers=args.workers,
+                                args.gap_tolerance, args.pairs, args.seed, patience=args.patience, workers=workers,
                                 action_mode=args.action_mode, candidates=args.candidates,
-                                require_converged=args.require_converged, focus_shots=args.focus_shots)
+                                require_converged=args.require_converged, focus_shots=args.focus_shots,
+                                backend=args.backend)
     except (ValueError, RuntimeError, PermissionError) as err:
         parser.error(str(err))
     text = summary_table(meta)

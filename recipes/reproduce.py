@@ -14,7 +14,9 @@ alone. Before starting, it prints what the pending runs cost at the rates the ru
 measured. The RTG datasets the runs need are generated first (``recipes/generate.py``, the task's
 command of ``DATASETS``). ``--jobs`` runs train side by side, one thread each (``--threads``); one
 progress bar counts the interactions of all runs. A run that fails is reported with its log
-(``<--out>/logs/``) and the others go on. At the end it writes the figures, a panel per task
+(``<--out>/logs/``) and the others go on. ``--backend ray`` makes each run a Ray task of
+``--threads`` CPUs (and each generation round one of one CPU), on a local Ray or on the cluster at
+``--address``; across machines the checkout and ``--out`` must be on a shared disk. At the end it writes the figures, a panel per task
 (``<--out>/figures/<metric>.png``), each task's ``<--out>/<task>/summary.csv`` (a row per run) and
 ``<--out>/summary.md``: per experiment, final success as mean ± std over seeds, a row per method
 and learner, a column per task.
@@ -138,8 +140,9 @@ def one_thread_each(threads: int) -> dict[str, str]:
     return env
 
 
-def ensure_datasets(runs: list[Run], out: Path, workers: int) -> list[str]:
-    """Generate (or finish) every dataset the runs need; the tasks whose generation failed."""
+def ensure_datasets(runs: list[Run], out: Path, workers: int, on_ray: list[str]) -> list[str]:
+    """Generate (or finish) every dataset the runs need (``on_ray``: the options that put its rounds on
+    the Ray instance of the runs); the tasks whose generation failed."""
     failed = []
     for task in sorted({r.task for r in runs if r.method in DATA_METHODS}):
         path = Path(f"data/{task}")
@@ -149,7 +152,7 @@ def ensure_datasets(runs: list[Run], out: Path, workers: int) -> list[str]:
         log.parent.mkdir(parents=True, exist_ok=True)
         tqdm.write(f"generating the {task} dataset into {path} (log: {log})")
         cmd = [sys.executable, str(RECIPES / "generate.py"), "--task", task, "--out", str(path),
-               "--workers", str(workers), *DATASETS[task]]
+               "--workers", str(workers), *on_ray, *DATASETS[task]]
         with log.open("a") as f:
             if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode:
                 failed.append(task)
@@ -247,15 +250,20 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", metavar="NAME",
                         help="only the runs of these methods, named as their folders (e.g. rtg-ddqn vanilla-ddqn bc)")
     parser.add_argument("--learners", nargs="+", choices=tuple(LEARNERS), help="only the runs of these learners")
-    parser.add_argument("--jobs", type=int, default=2, help="training runs side by side")
+    parser.add_argument("--jobs", type=int, help="training runs side by side (default: 2; on Ray, its CPUs / --threads)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local",
+                        help="ray: each run (and each generation round) a Ray task (pip install -e '.[ray]')")
+    parser.add_argument("--address", help="ray: the cluster to run on; default a local Ray of --jobs x --threads CPUs")
     parser.add_argument("--threads", type=int, default=1, help="torch / numba threads per run")
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--interactions", type=int, default=0,
                         help="> 0: every run trains this many interactions instead of its task's budget (a smoke test)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their state; run nothing")
     args = parser.parse_args()
-    if args.jobs < 1 or args.threads < 1 or args.interactions < 0 or min(args.seeds) < 0:
+    if (args.jobs is not None and args.jobs < 1) or args.threads < 1 or args.interactions < 0 or min(args.seeds) < 0:
         parser.error("--jobs and --threads must be >= 1, --interactions >= 0 and every --seeds >= 0")
+    if args.address and args.backend != "ray":
+        parser.error("--address needs --backend ray")
     interactions = args.interactions or None
     runs = list(dict.fromkeys(r for name in args.experiment for r in EXPERIMENTS[name][1](args.tasks, args.seeds)))
     names = {r.name for r in runs}
@@ -271,11 +279,19 @@ def main() -> None:
     for run, (state, reached) in states.items():
         tqdm.write(f"{run.learner:>6} {run.task:>9} {run.name:>14} seed {run.seed}: {state}"
                    + (f" at {reached:,}" if state == "unfinished" else ""))
-    tqdm.write(plan(runs, states, args.out, args.jobs, interactions))
+    tqdm.write(plan(runs, states, args.out, args.jobs or 2, interactions))
     if args.dry_run:
         return
+    on_ray: list[str] = []
+    if args.backend == "ray":
+        from rtg.distributed import RemoteCommand, address, connect
+
+        cpus = connect(args.address, None if args.address else (args.jobs or 2) * args.threads)
+        args.jobs = args.jobs or max(cpus // args.threads, 1)
+        on_ray = ["--backend", "ray", "--address", address(), "--num-cpus", str(cpus)]
+    args.jobs = args.jobs or 2
     failed = {r: f"generating the {r.task} dataset failed" for r in runs
-              if r.method in DATA_METHODS and r.task in ensure_datasets(runs, args.out, args.jobs)}
+              if r.method in DATA_METHODS and r.task in ensure_datasets(runs, args.out, args.jobs, on_ray)}
     pending = [r for r in runs if states[r][0] in ("todo", "unfinished") and r not in failed]
     failed |= {r: states[r][0] for r in runs if states[r][0].startswith("conflict")}
     total = sum(r.config(args.out, interactions).interactions for r in runs)
@@ -293,9 +309,12 @@ def main() -> None:
                     argv += [f"--{f.name.replace('_', '-')}"] + ([] if isinstance(value, bool) else [str(value)])
             log = args.out / "logs" / run.learner / run.task / f"{run.name}-seed{run.seed}.log"
             log.parent.mkdir(parents=True, exist_ok=True)
-            with log.open("a") as f:
-                running[run] = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT,
-                                                env=one_thread_each(args.threads))
+            if args.backend == "ray":
+                running[run] = RemoteCommand(argv, str(log), one_thread_each(args.threads), args.threads)
+            else:
+                with log.open("a") as f:
+                    running[run] = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT,
+                                                    env=one_thread_each(args.threads))
         time.sleep(2.0)
         for run, proc in list(running.items()):
             reached = last_row(run.folder(args.out)).get("budget", 0)

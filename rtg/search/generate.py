@@ -19,6 +19,7 @@ from pathlib import Path
 import numba
 import numpy as np
 import torch
+from tensordict import TensorDict
 from tqdm import tqdm
 
 import rtg
@@ -27,13 +28,15 @@ from rtg.search.beam import GAP_TOLERANCE, beam_search, genuine
 from rtg.search.dataset import (finished_shards, load_dataset, read_metadata, read_round, write_metadata,
                                  write_shard)
 
-__all__ = ["branching", "generate_dataset", "summary_table"]
+GENERATION_BACKENDS = ("processes", "ray")  # where the rounds of a generation run
+
+__all__ = ["GENERATION_BACKENDS", "branching", "generate_dataset", "summary_table"]
 
 def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 8,
                      depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = GAP_TOLERANCE, pairs: int = 8,
                      seed: int = 0, progress: bool = True, patience: int = 1, action_mode: str = "discrete",
                      candidates: int = 48, require_converged: bool = False, workers: int = 1,
-                     focus_shots: bool = True) -> dict:
+                     focus_shots: bool = True, backend: str = "processes") -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
 
     The dataset is rounds 0, 1, … up to the first at which it holds ``transitions``; round r is
@@ -65,6 +68,10 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
             run on one thread here, and in a worker process otherwise. A worker's round that finishes
             beyond the dataset's last round is kept on disk, outside the dataset, for a later,
             larger run.
+        backend: where the rounds run: ``"processes"`` (local worker processes) or ``"ray"`` (each
+            round a Ray task of one CPU, ``workers`` of them in flight, on the Ray instance this
+            process is connected to, else on a local one of ``workers`` CPUs; see
+            :mod:`rtg.search.ray_rounds`). The dataset is the same with either.
 
     Raises:
         ValueError: if an argument is out of range, or ``out`` holds a dataset of another task,
@@ -82,6 +89,8 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         raise ValueError(f"task must be one of {rtg.TASKS}, got {task!r}")
     if action_mode not in rtg.envs.ACTION_MODES:
         raise ValueError(f"action_mode must be one of {rtg.envs.ACTION_MODES}, got {action_mode!r}")
+    if backend not in GENERATION_BACKENDS:
+        raise ValueError(f"backend must be one of {GENERATION_BACKENDS}, got {backend!r}")
     out = Path(out)
     config = {"task": task, "breadth": breadth, "depth": depth, "min_improvement": min_improvement,
               "gap_tolerance": gap_tolerance, "patience": patience, "pairs": pairs, "seed": seed,
@@ -92,10 +101,10 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
     if hinged:  # focus_shots acts on the chain shot only
         config["focus_shots"] = focus_shots
     with exclusive_lock(out, "a dataset generation"):
-        return _generate(out, config, transitions, workers, progress)
+        return _generate(out, config, transitions, workers, progress, backend)
 
 
-def _generate(out: Path, config: dict, transitions: int, workers: int, progress: bool) -> dict:
+def _generate(out: Path, config: dict, transitions: int, workers: int, progress: bool, backend: str) -> dict:
     if (out / "metadata.json").exists():
         meta = read_metadata(out, config["task"])
         if meta["format_version"] == 1:
@@ -146,7 +155,11 @@ def _generate(out: Path, config: dict, transitions: int, workers: int, progress:
         return (r for r in itertools.count() if r not in rounds)
 
     save()
-    if workers == 1 and _single_threaded():  # (else in a single-threaded worker: see _run_in_processes)
+    if backend == "ray":
+        from rtg.search.ray_rounds import run_in_ray
+
+        run_in_ray(job, todo, workers, lambda: held() < transitions, record, bar)
+    elif workers == 1 and _single_threaded():  # (else in a single-threaded worker: see _run_in_processes)
         while held() < transitions:
             r = next(todo())
             bar.set_description(f"round {r}")
@@ -168,7 +181,15 @@ def _finish(out: Path, meta: dict) -> dict:
 
 def _run_round(out: str, task: str, action_mode: str, seed: int, pairs: int, search: dict, r: int,
                progress=None) -> dict:
-    """Search round ``r`` (its pairs drawn from seed ``(seed, r)``), write its shard, and return its record."""
+    """Search round ``r``, write its shard under ``out``, and return its record."""
+    data, entry = search_round(out, task, action_mode, seed, pairs, search, r, progress)
+    write_shard(out, r, data, entry)
+    return entry
+
+
+def search_round(out: str, task: str, action_mode: str, seed: int, pairs: int, search: dict, r: int,
+                 progress=None) -> tuple[TensorDict, dict]:
+    """Round ``r``'s transitions and record (its pairs drawn from seed ``(seed, r)``); writes nothing."""
     env = _env(task, seed, action_mode)
     gen = torch.Generator().manual_seed(seed * 1_000_003 + r)
     goals = env.task.sample_goal_states(pairs, gen)
@@ -183,8 +204,7 @@ def _run_round(out: str, task: str, action_mode: str, seed: int, pairs: int, sea
         "sqp_iterations_median": float(np.median(stats.iterations)) if len(stats.iterations) else float("nan"),
         "converged_fraction": len(stats.gaps) / max(stats.candidates, 1),
     }
-    write_shard(out, r, data, entry)
-    return entry
+    return data, entry
 
 
 def _single_threaded() -> bool:
@@ -218,37 +238,55 @@ def _run_round_reporting(job: tuple, r: int) -> dict:
     return _run_round(*job, r, report)
 
 
+SINGLE_THREADED = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
+
+
+def schedule(submit, ready, result, cancel, todo, workers: int, short, record, bar, poll=None) -> None:
+    """Keep ``workers`` rounds from ``todo()`` in flight while ``short()``, each finished one's record
+    passed to ``record`` (in the order they finish); once the target is reached the rounds still
+    running are cancelled (their partial work is not kept). ``submit(r)`` starts round r and
+    returns a handle; ``ready``, ``result`` and ``cancel`` take one; ``poll()`` runs between checks."""
+    running: dict = {}
+    try:
+        while short():
+            for r in todo():
+                if len(running) == workers:
+                    break
+                if r not in running:
+                    running[r] = submit(r)
+            bar.set_description(f"rounds to {max(running)}")
+            time.sleep(0.5)
+            if poll is not None:
+                poll()
+            for r in [r for r, handle in running.items() if ready(handle)]:
+                record(result(running.pop(r)))
+    finally:
+        for handle in running.values():
+            cancel(handle)
+
+
 def _run_in_processes(job: tuple, todo, workers: int, short, record, bar) -> None:
-    """Rounds from ``todo()`` in ``workers`` single-threaded processes while ``short()``, each finished
-    round passed to ``record`` (in the order they finish); once the target is reached the rounds
-    still running are stopped (their partial work is not kept).
+    """:func:`schedule` over ``workers`` single-threaded local processes.
 
     A round's arithmetic depends on torch's and numba's thread counts (multi-threaded BLAS, the
     compiled constraints), so even one worker runs in its own process unless this one is
     single-threaded already: switching a process between thread counts (``torch.set_num_threads``)
     corrupts MKL's batched LU here.
     """
-    single = {k: "1" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
-    saved = {k: os.environ.get(k) for k in single}
-    os.environ.update(single)  # inherited by the spawned workers
+    saved = {k: os.environ.get(k) for k in SINGLE_THREADED}
+    os.environ.update(SINGLE_THREADED)  # inherited by the spawned workers
     context = multiprocessing.get_context("spawn")
     queue = context.Queue()
+
+    def progress() -> None:
+        while not queue.empty():
+            bar.update(queue.get())
+
     try:
         pool = context.Pool(workers, initializer=_start_worker, initargs=(queue, os.getpid()))
         try:
-            running: dict = {}
-            while short():
-                for r in todo():
-                    if len(running) == workers:
-                        break
-                    if r not in running:
-                        running[r] = pool.apply_async(_run_round_reporting, (job, r))
-                bar.set_description(f"rounds to {max(running)}")
-                time.sleep(0.5)
-                while not queue.empty():
-                    bar.update(queue.get())
-                for r in [r for r, result in running.items() if result.ready()]:
-                    record(running.pop(r).get())
+            schedule(lambda r: pool.apply_async(_run_round_reporting, (job, r)), lambda h: h.ready(),
+                     lambda h: h.get(), lambda h: None, todo, workers, short, record, bar, progress)
         finally:
             pool.terminate()
             pool.join()
