@@ -173,6 +173,9 @@ def validate(cfg: Config) -> None:
                          "(the RTG chains)")
     if cfg.interactions < cfg.num_envs:
         raise ValueError(f"--interactions ({cfg.interactions}) must be >= --num-envs ({cfg.num_envs})")
+    if cfg.interactions <= cfg.learning_starts:
+        raise ValueError(f"--interactions ({cfg.interactions}) must exceed --learning-starts ({cfg.learning_starts}): "
+                         "no gradient step would be taken and nothing evaluated")
 
 
 def differing_options(saved: dict, cfg: Config) -> list[str]:

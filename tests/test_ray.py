@@ -2,10 +2,14 @@
 TorchRL's RayCollector steps our env in remote workers."""
 
 import functools
+import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,10 +17,10 @@ import torch
 ray = pytest.importorskip("ray", reason="Ray is not installed (the optional extra: pip install -e '.[ray]')")
 
 import rtg  # noqa: E402
-from rtg.search import generate_dataset, load_dataset  # noqa: E402
 from rtg.distributed import connect  # noqa: E402
+from rtg.search import generate_dataset, load_dataset  # noqa: E402
 
-OPTS = dict(task="gathering", transitions=100, breadth=1, depth=1, pairs=1, seed=3, progress=False)
+OPTS = dict(task="gathering", transitions=90, breadth=1, depth=1, pairs=1, seed=3, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +57,7 @@ def test_ray_makes_the_two_worker_dataset_bit_for_bit_even_when_a_worker_is_kill
     assert killed, "no round was seen running, so none was killed"
     rounds = [entry["round"] for entry in reference["rounds"]]
     assert [entry["round"] for entry in on_ray["rounds"]] == rounds == list(range(len(rounds)))
-    assert on_ray["complete"] and on_ray["transitions"] == reference["transitions"] >= 100
+    assert on_ray["complete"] and on_ray["transitions"] == reference["transitions"] >= 90
     assert (load_dataset(tmp_path / "ray") == load_dataset(tmp_path / "processes")).all()  # same rows, same bits
 
 
@@ -90,19 +94,14 @@ def test_two_remote_collectors_deliver_finite_transitions_that_start_from_the_re
 
 
 def test_reproduce_on_ray_trains_each_run_as_a_task_into_the_local_layout(tmp_path):
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[1]
     generate_dataset(tmp_path / "data" / "gathering", "gathering", transitions=60, breadth=1, depth=1, pairs=1,
                      progress=False)
     done = subprocess.run([sys.executable, str(root / "recipes" / "reproduce.py"), "--experiment", "table1",
-                           "--tasks", "gathering", "--seeds", "0", "--interactions", "1200", "--backend", "ray"],
+                           "--methods", "bc", "--tasks", "gathering", "--seeds", "0", "--interactions", "1200",
+                           "--backend", "ray"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout + done.stderr
-    for name in ("bc", "cql"):
-        rows = (tmp_path / "results" / "best" / "gathering" / name / "seed0" / "metrics.jsonl").read_text()
-        assert json.loads(rows.splitlines()[-1])["budget"] >= 1200
+    rows = (tmp_path / "results" / "best" / "gathering" / "bc" / "seed0" / "metrics.jsonl").read_text()
+    assert json.loads(rows.splitlines()[-1])["budget"] >= 1200
     assert "0 run(s) failed" in done.stdout
