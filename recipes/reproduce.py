@@ -200,7 +200,7 @@ def table(out: Path, runs: list[Run], budget: dict[str, int]) -> str:
         if not cell or not (cell["final"] or cell["short"]):
             return "–"
         final, short = cell["final"], cell["short"]
-        mean = f"{100 * statistics.mean(final):.0f} ± {100 * statistics.pstdev(final):.0f} % ({len(final)})" \
+        mean = f"{100 * statistics.mean(final):.1f} ± {100 * statistics.pstdev(final):.1f} % ({len(final)})" \
             if final else ""
         return ", ".join(filter(None, [mean, f"{len(short)} short (at {min(short):,})" if short else ""]))
 
