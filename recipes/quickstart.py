@@ -7,7 +7,7 @@
    ``--interactions`` each (``recipes/train.py``; the paper trains for 350k), with the settings that
    learn within this budget: log Q and the object network of width 32 (``--value-transform log
    --network objects --hidden 32``; the paper's MLP and TD loss need far more interactions, see
-   results/README.md),
+   results/archive/README.md),
 3. plots both learning curves (``recipes/plot.py``) and renders one greedy episode of the RTG
    agent as a GIF.
 Takes a few minutes on two CPU cores; every step resumes if interrupted.

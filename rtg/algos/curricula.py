@@ -5,7 +5,7 @@ stage's pool until the recent episodes succeed often enough, then moves on to th
 the last stage it starts from the task's p(s0). What differs is where the pools come from:
 
 - Reverse Curriculum Generation (Florensa et al., 2017): Brownian starts, i.e. states visited by
-  uniformly random pushes from goal states (``notes/peers-and-baselines.md`` §2.1); stage i holds those
+  uniformly random pushes from goal states (the random actions are our discrete pushes); stage i holds those
   with ``r(s) < ε_i``, r the beam search's ranking function measured to the goal state the walk began at.
 - Backplay (Resnick et al., 2018): one demonstration, here an RTG chain into the goal; stage j starts
   from its states j … j + width − 1 pushes before the goal, so the start window moves back one push

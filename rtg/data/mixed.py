@@ -4,8 +4,8 @@ RLPD-style symmetric sampling (Ball et al., 2023) as RTG trains (paper §4.3): a
 holds exactly ``round(f·B)`` rows from the offline (RTG) buffer and the rest from the online one.
 Each side is its own TorchRL buffer with its own :class:`~torchrl.data.PrioritizedSampler`, so
 importance weights are normalised within the side they were drawn from, and priority updates are
-routed back to the side each row came from (TorchRL's ``ReplayBufferEnsemble`` drops them: see
-``notes/torchrl-0.14.md`` §2.2).
+routed back to the side each row came from (TorchRL 0.14's ``ReplayBufferEnsemble`` drops them:
+its ``update_priority`` reaches a ``SamplerEnsemble`` that only warns it is not prioritized).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """What one action does to a batch of states: the native simulator's push, or its Box2D twin.
 
-Both backends share the action semantics of DESIGN.md §4: the discrete action ``8·i + j`` places
+Both backends share one action semantics (docs/environments.md, *Actions*): the discrete action ``8·i + j`` places
 the pusher behind object i (body i + 1) by the α rule (:func:`rtg.sim.pusher_start`, the same
 code for both) and drives it ``stride`` along angle ``2πj/8``; the continuous action
 ``(x, y, Δx, Δy)`` places it at (x, y) and drives it by (Δx, Δy). A start that overlaps a body is

@@ -1,4 +1,4 @@
-"""Push-action dynamics: where the pusher starts, and how it is driven (DESIGN.md §4).
+"""Push-action dynamics: where the pusher starts, and how it is driven (docs/environments.md, *Actions*).
 
 One function defines what a push does; the environments, forward replay and the benchmarks all
 call :func:`push`. A push places the pusher (body 0) collision-free behind the chosen object by

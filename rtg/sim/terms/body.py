@@ -1,6 +1,6 @@
 """Per-body terms: exact rigid inertia, damping and the tanh-bounded force on the pusher.
 
-With the body frame at the centroid (Pan & Manocha 2018; notes/simulator-and-solver.md §2):
+With the body frame at the centroid (Pan & Manocha 2018, the paper's Eq. 8):
 
 - inertia ``I = m/(2Δt²)|c₁ - 2c₀ + c₋₁|² + I_c/(2Δt²)(6 - 4cos(θ₁-θ₀) - 4cos(θ₀-θ₋₁) + 2cos(θ₁-θ₋₁))``
   (the exact integral ``ρ/(2Δt²)∫‖X(x,p₁) - 2X(x,p₀) + X(x,p₋₁)‖²``);
