@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
 from plot import METRICS, SUMMARY_COLUMNS, draw, label, read_runs, summary_rows  # noqa: E402  (the recipes beside)
-from train import DATA_METHODS, Config, differing_options, validate  # noqa: E402
+from train import METHOD, Config, differing_options, run_name, validate  # noqa: E402
 
 from rtg.search import read_metadata  # noqa: E402
 from rtg.search.dataset import is_complete  # noqa: E402
@@ -73,10 +73,10 @@ class Run:
 
     @property
     def name(self) -> str:
-        return self.method if self.method in ("bc", "cql") else f"{self.method}-{self.algo}"
+        return run_name(self.method, self.algo)
 
     def config(self, out: Path, interactions: int | None = None) -> Config:
-        learner = {} if self.method in ("bc", "cql") else LEARNERS[self.learner][self.algo]
+        learner = LEARNERS[self.learner][self.algo] if METHOD[self.method].interacts else {}
         return Config(task=self.task, algo=self.algo, method=self.method, seed=self.seed,
                       interactions=interactions or BUDGET[self.task], dataset=f"data/{self.task}",
                       out=str(out / self.learner), **learner)
@@ -119,7 +119,7 @@ def status(run: Run, out: Path, interactions: int | None = None) -> tuple[str, i
     reached = last.get("budget", last.get("interactions", 0))
     if reached < cfg.interactions:
         return "unfinished", reached
-    if cfg.method in DATA_METHODS and (folder / "checkpoint.pt").exists():  # (a committed run has none to check)
+    if METHOD[cfg.method].reads_dataset and (folder / "checkpoint.pt").exists():  # (a committed run has none to check)
         trained_on = torch.load(folder / "checkpoint.pt", mmap=True, weights_only=False)["dataset"]
         meta = read_metadata(Path(cfg.dataset), cfg.task)
         if trained_on != {k: meta[k] for k in ("config", "transitions", "rtg_version")}:
@@ -144,7 +144,7 @@ def ensure_datasets(runs: list[Run], out: Path, workers: int, on_ray: list[str])
     """Generate (or finish) every dataset the runs need (``on_ray``: the options that put its rounds on
     the Ray instance of the runs); the tasks whose generation failed."""
     failed = []
-    for task in sorted({r.task for r in runs if r.method in DATA_METHODS}):
+    for task in sorted({r.task for r in runs if METHOD[r.method].reads_dataset}):
         path = Path(f"data/{task}")
         if (path / "metadata.json").exists() and is_complete(read_metadata(path, task)):
             continue
@@ -291,7 +291,7 @@ def main() -> None:
         on_ray = ["--backend", "ray", "--address", address(), "--num-cpus", str(cpus)]
     args.jobs = args.jobs or 2
     failed = {r: f"generating the {r.task} dataset failed" for r in runs
-              if r.method in DATA_METHODS and r.task in ensure_datasets(runs, args.out, args.jobs, on_ray)}
+              if METHOD[r.method].reads_dataset and r.task in ensure_datasets(runs, args.out, args.jobs, on_ray)}
     pending = [r for r in runs if states[r][0] in ("todo", "unfinished") and r not in failed]
     failed |= {r: states[r][0] for r in runs if states[r][0].startswith("conflict")}
     total = sum(r.config(args.out, interactions).interactions for r in runs)

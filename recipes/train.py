@@ -56,12 +56,44 @@ from rtg.search.figures import chain
 GAMMA = {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}  # Table 2
 DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # App. D, object shifts in U(±δ)²
 ALGOS = ("dqn", "ddqn", "td3")
-TD3_METHODS = ("rtg", "vanilla", "iher", "random")  # the others need discrete actions (chains, curricula, BC, CQL)
-DATA_METHODS = ("rtg", "random", "rtg_dr", "backplay", "bc", "cql")  # read (or generate) the RTG dataset
-REPLAY_METHODS = ("rtg", "random", "rtg_dr", "bc", "cql", "scripted")  # sample from an offline buffer
-RESET_POOL_METHODS = ("rtg", "random", "rtg_dr", "scripted")  # start half the episodes from the offline states
-OFFLINE_METHODS = ("bc", "cql")  # never interact
-CHAIN_METHODS = ("rtg", "rtg_dr")  # replay the RTG dataset itself, whose rows chain to the goal
+
+
+@dataclass(frozen=True)
+class Method:
+    """What a ``--method`` takes from the recipe: its offline data, where that data goes, how it starts episodes."""
+
+    data: str = ""  # offline data: "rtg" (the RTG dataset), "random" (as many random-policy transitions),
+    # "demonstrations" (the RTG chains into the goal), "scripted" (push-home demonstrations from p(s0)), "" none
+    replay: bool = False  # sample offline_fraction of each batch from the offline data
+    reset_pool: bool = False  # start reset_fraction of the episodes from the offline data's states
+    interacts: bool = True  # False: offline only, the gradient steps of an online run and no interaction
+    curriculum: str = ""  # "rcg" | "backplay": a start-state curriculum
+    continuous: bool = False  # TD3 runs it too (the others need discrete pushes)
+
+    @property
+    def reads_dataset(self) -> bool:
+        """Whether it reads (or generates) the RTG dataset: its data, its size or its chains."""
+        return self.data in ("rtg", "random", "demonstrations") or self.curriculum == "backplay"
+
+    @property
+    def chains(self) -> bool:
+        """Whether its offline rows are the RTG dataset itself, whose rows chain to the goal."""
+        return self.data == "rtg" and self.replay and self.interacts
+
+
+METHOD = {
+    "rtg": Method(data="rtg", replay=True, reset_pool=True, continuous=True),
+    "vanilla": Method(continuous=True),
+    "iher": Method(continuous=True),  # (the implicit-HER reward: see the loop)
+    "random": Method(data="random", replay=True, reset_pool=True, continuous=True),
+    "rtg_dr": Method(data="rtg", replay=True, reset_pool=True),  # (domain-randomised starts: see the env)
+    "rcg": Method(curriculum="rcg"),
+    "backplay": Method(curriculum="backplay"),
+    "bc": Method(data="demonstrations", replay=True, interacts=False),
+    "cql": Method(data="rtg", replay=True, interacts=False),
+    "scripted": Method(data="scripted", replay=True, reset_pool=True),
+}
+assert tuple(METHOD) == METHODS  # one entry per method of rtg.algos
 PHASES = ("policy", "env", "extend", "sample", "grad", "priority", "eval", "checkpoint")  # timed, in order
 # what the losses read from a replayed row (the states stay out: 72 floats a row that only the reset
 # pool, taken from the dataset itself, and the implicit-HER reward, taken before storing, need)
@@ -160,17 +192,20 @@ def validate(cfg: Config) -> None:
     hidden = cfg.hidden.split(",")
     if not all(h.strip().isdigit() and int(h) > 0 for h in hidden):
         raise ValueError(f"--hidden must be comma-separated layer widths > 0, e.g. 512,512,128, got {cfg.hidden!r}")
-    if cfg.algo == "td3" and cfg.method not in TD3_METHODS:
-        raise ValueError(f"--algo td3 runs --method {' / '.join(TD3_METHODS)}; {cfg.method!r} needs discrete pushes")
+    method = METHOD[cfg.method]
+    if cfg.algo == "td3" and not method.continuous:
+        allowed = " / ".join(m for m, plan in METHOD.items() if plan.continuous)
+        raise ValueError(f"--algo td3 runs --method {allowed}; {cfg.method!r} needs discrete pushes")
     if (cfg.network != "mlp" or cfg.layer_norm or cfg.precision == "bfloat16") and (
-            cfg.algo == "td3" or cfg.method in OFFLINE_METHODS):
+            cfg.algo == "td3" or not method.interacts):
         raise ValueError("--network, --layer-norm and --precision bfloat16 shape the DQN / DDQN Q network; "
                          "not for --algo td3 or --method bc / cql")
-    if cfg.bc_weight and not (cfg.algo == "td3" and cfg.method in REPLAY_METHODS):
-        raise ValueError(f"--bc-weight needs --algo td3 and a method with offline data ({' / '.join(REPLAY_METHODS)})")
-    if cfg.return_bound and not (cfg.value_transform == "log" and cfg.method in CHAIN_METHODS):
-        raise ValueError(f"--return-bound needs --value-transform log and --method {' / '.join(CHAIN_METHODS)} "
-                         "(the RTG chains)")
+    if cfg.bc_weight and not (cfg.algo == "td3" and method.replay):
+        allowed = " / ".join(m for m, plan in METHOD.items() if plan.replay)
+        raise ValueError(f"--bc-weight needs --algo td3 and a method with offline data ({allowed})")
+    if cfg.return_bound and not (cfg.value_transform == "log" and method.chains):
+        allowed = " / ".join(m for m, plan in METHOD.items() if plan.chains)
+        raise ValueError(f"--return-bound needs --value-transform log and --method {allowed} (the RTG chains)")
     if cfg.interactions < cfg.num_envs:
         raise ValueError(f"--interactions ({cfg.interactions}) must be >= --num-envs ({cfg.num_envs})")
     if cfg.interactions <= cfg.learning_starts:
@@ -187,13 +222,16 @@ def differing_options(saved: dict, cfg: Config) -> list[str]:
             if k not in ("stop_after", "out", "wandb") and saved.get(k) != v]
 
 
+def run_name(method: str, algo: str) -> str:
+    """The folder of a run: ``<method>-<algo>``, or the method alone for the offline ones (no algorithm choice)."""
+    return method if not METHOD[method].interacts else f"{method}-{algo}"
+
+
 def train(cfg: Config) -> Path:
     validate(cfg)
-    offline_only = cfg.method in OFFLINE_METHODS
-    name = cfg.method if offline_only else f"{cfg.method}-{cfg.algo}"
-    run = Path(cfg.out) / cfg.task / name / f"seed{cfg.seed}"
+    run = Path(cfg.out) / cfg.task / run_name(cfg.method, cfg.algo) / f"seed{cfg.seed}"
     with exclusive_lock(run, "a training run"):
-        _train(cfg, run, offline_only)
+        _train(cfg, run, METHOD[cfg.method])
     return run
 
 
@@ -214,7 +252,7 @@ def _claim(run: Path, cfg: Config) -> tuple[str, str]:
         if differ:
             raise SystemExit(f"{run} holds a run with other options ({'; '.join(differ)}); use another --out")
         return saved["precision"], saved["precision_reason"] + " (kept from the run's start)"
-    if cfg.algo == "td3" or cfg.method in OFFLINE_METHODS:
+    if cfg.algo == "td3" or not METHOD[cfg.method].interacts:
         precision, reason = "float32", "the only precision of this learner"
     else:
         precision, reason = choose_precision(cfg.precision)
@@ -223,7 +261,7 @@ def _claim(run: Path, cfg: Config) -> tuple[str, str]:
     return precision, reason
 
 
-def _train(cfg: Config, run: Path, offline_only: bool) -> None:
+def _train(cfg: Config, run: Path, method: Method) -> None:
     precision, reason = _claim(run, cfg)
     tqdm.write(f"{run}: training in {precision} ({reason})")
     torch.manual_seed(cfg.seed)
@@ -243,10 +281,10 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
     offline_fraction = 0.0
     offline = prioritized_buffer(1, seed=cfg.seed + 1, **per)  # never sampled at offline fraction 0
     dataset_id = None
-    if cfg.method == "scripted":
+    if method.data == "scripted":
         data = scripted_transitions(cfg.task, cfg.dataset_transitions, seed=cfg.seed)
         dataset_id = {"scripted": cfg.dataset_transitions}
-    if cfg.method in DATA_METHODS:
+    if method.reads_dataset:
         path = Path(cfg.dataset or f"data/{cfg.task}" + "-continuous" * (mode == "continuous"))
         if not (path / "metadata.json").exists():
             generate_dataset(path, cfg.task, cfg.dataset_transitions, seed=cfg.seed, action_mode=mode)
@@ -256,21 +294,21 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
         data = load_dataset(path, cfg.task, mode)
         meta = read_metadata(path, cfg.task)
         dataset_id = {k: meta[k] for k in ("config", "transitions", "rtg_version")}
-        if cfg.method == "random":  # the same amount of random-exploration data
+        if method.data == "random":  # the same amount of random-exploration data
             data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed, action_mode=mode)
-        elif cfg.method == "bc":
+        elif method.data == "demonstrations":
             data = demonstrations(data)
     replay_keys = REPLAY_KEYS + [RETURN_BOUND_KEY] * cfg.return_bound
     if cfg.return_bound:
         data[RETURN_BOUND_KEY] = return_lower_bound(chain_pushes(path, env, data), gamma)
-    if cfg.method in REPLAY_METHODS:
+    if method.replay:
         offline = prioritized_buffer(data.batch_size[0], data=data.select(*replay_keys), seed=cfg.seed + 1, **per)
-        offline_fraction = 1.0 if offline_only else cfg.offline_fraction
-    if cfg.method in RESET_POOL_METHODS:
+        offline_fraction = cfg.offline_fraction if method.interacts else 1.0
+    if method.reset_pool:
         env.set_reset_pool(data["state"], cfg.reset_fraction)
     curriculum = None
-    if cfg.method in ("rcg", "backplay"):
-        stages = rcg_stages(env, seed=cfg.seed) if cfg.method == "rcg" else backplay_stages(chain(data))
+    if method.curriculum:
+        stages = rcg_stages(env, seed=cfg.seed) if method.curriculum == "rcg" else backplay_stages(chain(data))
         curriculum = StartCurriculum(env, stages, cfg.curriculum_threshold, cfg.curriculum_window)
     rb = MixedReplayBuffer(online, offline, offline_fraction, batch_size=cfg.batch_size)
 
@@ -306,8 +344,6 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
         if offline_fraction:
             rb.offline.load_state_dict(ckpt["offline"])
         env.rng.set_state(ckpt["env_rng"])
-        for rb_side, state in zip((rb.online, rb.offline), ckpt["buffer_rng"]):
-            rb_side._rng.set_state(state)
         torch.set_rng_state(ckpt["torch_rng"])
         td = env.reset(ckpt["td"].clone(), set_state=True)  # (reset writes into its input)
         td["step_count"] = ckpt["td"]["step_count"]  # the episodes continue where they were
@@ -325,7 +361,7 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
     lap = Laps(timing)
     while budget < cfg.interactions:
         lap.start()
-        if not offline_only:
+        if method.interacts:
             with torch.no_grad():
                 td = agent.policy(td)
             lap("policy")
@@ -375,7 +411,6 @@ def _train(cfg: Config, run: Path, offline_only: bool) -> None:
                         "online": rb.online.state_dict(),
                         "offline": rb.offline.state_dict() if offline_fraction else None,
                         "env_rng": env.rng.get_state(), "torch_rng": torch.get_rng_state(), "td": td.clone(),
-                        "buffer_rng": [rb.online._rng.get_state(), rb.offline._rng.get_state()],
                         "budget": budget, "interactions": interactions, "grad_steps": grad_steps, "owed": owed,
                         "next_eval": next_eval, "timing": timing, "precision": precision,
                         "curriculum": curriculum.state_dict() if curriculum is not None else None},

@@ -24,7 +24,7 @@ def prioritized_buffer(capacity: int, alpha: float = 0.6, beta: float = 0.4, dat
                        priority_key: str = "td_error", seed: int | None = None) -> TensorDictPrioritizedReplayBuffer:
     """A TorchRL prioritized buffer in RAM (optionally filled with ``data``).
 
-    With ``seed`` its sampling draws from its own ``torch.Generator`` (``rb._rng``); without, TorchRL's
+    With ``seed`` its sampling draws from its own ``torch.Generator`` (in its ``state_dict``); without, TorchRL's
     CPU sampler draws from numpy's global RNG, which ``torch.manual_seed`` does not seed.
 
     Example:

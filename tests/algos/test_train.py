@@ -123,14 +123,14 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     generate_dataset(tmp_path / "data", "gathering", transitions=50, breadth=1, depth=1, pairs=1, progress=False)
     generate_dataset(tmp_path / "data-continuous", "gathering", transitions=20, breadth=1, depth=1, pairs=1,
                      progress=False, action_mode="continuous", candidates=24)
-    runs = [("ddqn", m) for m in rtg.algos.METHODS] + [("dqn", "vanilla")] + [("td3", m) for m in recipe.TD3_METHODS]
+    runs = [("ddqn", m) for m in rtg.algos.METHODS] + [("dqn", "vanilla")] + [("td3", m) for m, plan in recipe.METHOD.items() if plan.continuous]
     for algo, method in runs:
         data = tmp_path / ("data-continuous" if algo == "td3" else "data")
         run = _run(recipe, tmp_path / "full", method, 800, data, algo=algo)
-        assert run.parent.name == (method if method in recipe.OFFLINE_METHODS else f"{method}-{algo}")
+        assert run.parent.name == (f"{method}-{algo}" if recipe.METHOD[method].interacts else method)
         rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
         assert [r["budget"] for r in rows] == [400, 800]
-        assert [r["interactions"] for r in rows] == ([0, 0] if method in recipe.OFFLINE_METHODS else [400, 800])
+        assert [r["interactions"] for r in rows] == ([400, 800] if recipe.METHOD[method].interacts else [0, 0])
         assert rows[-1]["grad_steps"] == (800 - 200) // 4 + 2  # every 4 interactions after learning_starts
         assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)
         assert (run / "metrics.csv").read_text().count("\n") == 3
