@@ -1,9 +1,10 @@
 """Ray's overhead on dataset generation: rounds per minute with ``--workers N`` against a local Ray of N CPUs.
 
 Both backends search the same rounds (the datasets are equal, which this script checks), each
-into a fresh folder, alternately, ``--repeats`` times; a round's cost includes shipping its shard
-back to the driver on Ray and the worker start-up of each generation on both. The local Ray
-instance is started once before the timed runs (its start-up is reported apart).
+into a fresh folder, alternately, ``--repeats`` times; on Ray a round's cost includes shipping its
+shard back to the driver. The local process pool is started by every generation; the local Ray
+instance once, before the timed runs (its start-up is reported apart), and its worker processes
+start in the first timed Ray run and are reused after it.
 
 Usage:
     python bench/ray_generation.py [--workers 2] [--transitions 200] [--repeats 2] [--task gathering]
