@@ -16,8 +16,8 @@ command of ``DATASETS``). ``--jobs`` runs train side by side, one thread each (`
 progress bar counts the interactions of all runs. A run that fails is reported with its log
 (``<--out>/logs/``) and the others go on. ``--backend ray`` makes each run a Ray task of
 ``--threads`` CPUs (and each generation round one of one CPU), on a local Ray or on the cluster at
-``--address``; across machines the checkout and ``--out`` must be on a shared disk. At the end it writes the figures, a panel per task
-(``<--out>/figures/<metric>.png``), each task's ``<--out>/<task>/summary.csv`` (a row per run) and
+``--address``; across machines the checkout and ``--out`` must be on a shared disk. At the end it
+writes the figures, a panel per task (``<--out>/figures/<metric>.png``), each task's ``<--out>/<task>/summary.csv`` (a row per run) and
 ``<--out>/summary.md``: per experiment, final success as mean ± std over seeds, a row per method
 and learner, a column per task.
 """
@@ -40,7 +40,7 @@ import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
-from plot import METRICS, SUMMARY_COLUMNS, draw, label, read_runs, summary_rows  # noqa: E402  (the recipes beside)
+from plot import METRICS, SUMMARY_COLUMNS, budget, draw, label, read_runs, summary_rows  # noqa: E402  (recipes)
 from train import METHOD, Config, differing_options, run_name, validate  # noqa: E402
 
 from rtg.search import read_metadata  # noqa: E402
@@ -115,8 +115,7 @@ def status(run: Run, out: Path, interactions: int | None = None) -> tuple[str, i
     differ = differing_options(json.loads(info.read_text())["config"], cfg)
     if differ:
         return f"conflict: {folder} holds other options ({'; '.join(differ)})", 0
-    last = last_row(folder)
-    reached = last.get("budget", last.get("interactions", 0))
+    reached = reached_budget(folder)
     if reached < cfg.interactions:
         return "unfinished", reached
     if METHOD[cfg.method].reads_dataset and (folder / "checkpoint.pt").exists():  # (a committed run has none to check)
@@ -132,6 +131,12 @@ def last_row(folder: Path) -> dict:
     log = folder / "metrics.jsonl"
     lines = [line for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
     return json.loads(lines[-1]) if lines else {}
+
+
+def reached_budget(folder: Path) -> int:
+    """The budget of the last evaluation of the run in ``folder``; 0 before the first."""
+    last = last_row(folder)
+    return budget(last) if last else 0
 
 
 def one_thread_each(threads: int) -> dict[str, str]:
@@ -164,10 +169,9 @@ def seconds_per_interaction(run: Run, out: Path) -> float | None:
     """Measured cost of one interaction of ``run``: the runs on disk of the same task and learner (else of the
     learner on any task), each timed by its logged time split at its last evaluation; ``None`` without any."""
     def rate(rows_of: list[dict]) -> list[float]:
-        return [sum(v for k, v in r.items() if k.startswith("time_")) / r["budget"] for r in rows_of if r]
-    same_task = rate([last_row(f) for f in (out / run.learner / run.task).glob("*/seed*")])
-    any_task = rate([last_row(f) for f in (out / run.learner).glob("*/*/seed*")])
-    measured = same_task or any_task
+        return [sum(v for k, v in r.items() if k.startswith("time_")) / budget(r) for r in rows_of if r]
+    measured = (rate([last_row(f) for f in (out / run.learner / run.task).glob("*/seed*")])
+                or rate([last_row(f) for f in (out / run.learner).glob("*/*/seed*")]))
     return statistics.median(measured) if measured else None
 
 
@@ -183,7 +187,7 @@ def plan(runs: list[Run], states: dict, out: Path, jobs: int, interactions: int 
             + (f", plus {unknown} run(s) with no measured rate for their learner yet" if unknown else ""))
 
 
-def table(out: Path, runs: list[Run], budget: dict[str, int]) -> str:
+def table(out: Path, runs: list[Run], budgets: dict[str, int]) -> str:
     """Markdown: final success rate (mean ± std over the seeds at their budget), a row per method and learner,
     a column per task; runs still short of their budget are counted beside."""
     tasks = sorted({r.task for r in runs}, key=TASKS.index)
@@ -191,10 +195,10 @@ def table(out: Path, runs: list[Run], budget: dict[str, int]) -> str:
     for run in runs:
         last = last_row(run.folder(out))
         cell = cells.setdefault((f"{label(run.name)} ({run.learner})", run.task), {"final": [], "short": []})
-        if last.get("budget", 0) >= budget[run.task]:
+        if last and budget(last) >= budgets[run.task]:
             cell["final"].append(last["success_rate"])
         elif last:
-            cell["short"].append(last["budget"])
+            cell["short"].append(budget(last))
 
     def text(cell: dict | None) -> str:
         if not cell or not (cell["final"] or cell["short"]):
@@ -231,14 +235,14 @@ def write_results(out: Path, runs: list[Run], experiments: list[str], interactio
         (out / "figures").mkdir(exist_ok=True)
         for metric in METRICS:
             draw(panels, metric, out / "figures" / f"{metric}.png")
-    budget = {t: interactions or BUDGET[t] for t in tasks}
+    budgets = {t: interactions or BUDGET[t] for t in tasks}
     seeds = sorted({r.seed for r in runs})
     sections = []
     for name in experiments:
         declared = set(EXPERIMENTS[name][1](tasks, seeds))
         sections.append(f"## {name}: {EXPERIMENTS[name][0]}\n\nFinal success, mean ± std over the seeds at the "
-                        f"budget ({', '.join(f'{t} {b:,}' for t, b in budget.items())} interactions; seeds in "
-                        f"brackets).\n\n" + table(out, [r for r in runs if r in declared], budget))
+                        f"budget ({', '.join(f'{t} {b:,}' for t, b in budgets.items())} interactions; seeds in "
+                        f"brackets).\n\n" + table(out, [r for r in runs if r in declared], budgets))
     (out / "summary.md").write_text("\n".join(sections))
 
 
@@ -317,7 +321,7 @@ def main() -> None:
                                                     env=one_thread_each(args.threads))
         time.sleep(2.0)
         for run, proc in list(running.items()):
-            reached = last_row(run.folder(args.out)).get("budget", 0)
+            reached = reached_budget(run.folder(args.out))
             bar.update(max(reached - done[run], 0))
             done[run] = max(done[run], reached)
             if proc.poll() is not None:

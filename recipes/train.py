@@ -94,6 +94,11 @@ METHOD = {
     "scripted": Method(data="scripted", replay=True, reset_pool=True),
 }
 assert tuple(METHOD) == METHODS  # one entry per method of rtg.algos
+
+
+def methods_where(quality: str) -> str:
+    """The methods whose :class:`Method` has ``quality`` set, for error messages (``"rtg / vanilla / ..."``)."""
+    return " / ".join(m for m, plan in METHOD.items() if getattr(plan, quality))
 PHASES = ("policy", "env", "extend", "sample", "grad", "priority", "eval", "checkpoint")  # timed, in order
 # what the losses read from a replayed row (the states stay out: 72 floats a row that only the reset
 # pool, taken from the dataset itself, and the implicit-HER reward, taken before storing, need)
@@ -194,18 +199,17 @@ def validate(cfg: Config) -> None:
         raise ValueError(f"--hidden must be comma-separated layer widths > 0, e.g. 512,512,128, got {cfg.hidden!r}")
     method = METHOD[cfg.method]
     if cfg.algo == "td3" and not method.continuous:
-        allowed = " / ".join(m for m, plan in METHOD.items() if plan.continuous)
-        raise ValueError(f"--algo td3 runs --method {allowed}; {cfg.method!r} needs discrete pushes")
+        raise ValueError(f"--algo td3 runs --method {methods_where('continuous')}; "
+                         f"{cfg.method!r} needs discrete pushes")
     if (cfg.network != "mlp" or cfg.layer_norm or cfg.precision == "bfloat16") and (
             cfg.algo == "td3" or not method.interacts):
         raise ValueError("--network, --layer-norm and --precision bfloat16 shape the DQN / DDQN Q network; "
                          "not for --algo td3 or --method bc / cql")
     if cfg.bc_weight and not (cfg.algo == "td3" and method.replay):
-        allowed = " / ".join(m for m, plan in METHOD.items() if plan.replay)
-        raise ValueError(f"--bc-weight needs --algo td3 and a method with offline data ({allowed})")
+        raise ValueError(f"--bc-weight needs --algo td3 and a method with offline data ({methods_where('replay')})")
     if cfg.return_bound and not (cfg.value_transform == "log" and method.chains):
-        allowed = " / ".join(m for m, plan in METHOD.items() if plan.chains)
-        raise ValueError(f"--return-bound needs --value-transform log and --method {allowed} (the RTG chains)")
+        raise ValueError(f"--return-bound needs --value-transform log and --method {methods_where('chains')} "
+                         "(the RTG chains)")
     if cfg.interactions < cfg.num_envs:
         raise ValueError(f"--interactions ({cfg.interactions}) must be >= --num-envs ({cfg.num_envs})")
     if cfg.interactions <= cfg.learning_starts:

@@ -182,12 +182,12 @@ def _finish(out: Path, meta: dict) -> dict:
 def _run_round(out: str, task: str, action_mode: str, seed: int, pairs: int, search: dict, r: int,
                progress=None) -> dict:
     """Search round ``r``, write its shard under ``out``, and return its record."""
-    data, entry = search_round(out, task, action_mode, seed, pairs, search, r, progress)
+    data, entry = search_round(task, action_mode, seed, pairs, search, r, progress)
     write_shard(out, r, data, entry)
     return entry
 
 
-def search_round(out: str, task: str, action_mode: str, seed: int, pairs: int, search: dict, r: int,
+def search_round(task: str, action_mode: str, seed: int, pairs: int, search: dict, r: int,
                  progress=None) -> tuple[TensorDict, dict]:
     """Round ``r``'s transitions and record (its pairs drawn from seed ``(seed, r)``); writes nothing."""
     env = _env(task, seed, action_mode)

@@ -22,19 +22,19 @@ MAX_RETRIES = 3  # times a round lost with its worker (killed, out of memory, no
 
 
 @ray.remote(num_cpus=1, max_retries=MAX_RETRIES, runtime_env={"env_vars": SINGLE_THREADED})
-def _round_task(job: tuple, r: int):
-    return search_round(*job, r)
+def _round_task(search: tuple, r: int):
+    return search_round(*search, r)
 
 
 def run_in_ray(job: tuple, todo, workers: int, short, record, bar) -> None:
     """:func:`rtg.search.generate.schedule` over Ray tasks, ``workers`` in flight."""
     connect(num_cpus=workers)
-    out = job[0]
+    out, search = job[0], job[1:]  # (the workers get the search settings, not the driver's folder)
 
     def result(ref) -> dict:
         data, entry = ray.get(ref)
         write_shard(out, entry["round"], data, entry)
         return entry
 
-    schedule(lambda r: _round_task.remote(job, r), lambda ref: bool(ray.wait([ref], timeout=0)[0]),
+    schedule(lambda r: _round_task.remote(search, r), lambda ref: bool(ray.wait([ref], timeout=0)[0]),
              result, lambda ref: ray.cancel(ref, force=True), todo, workers, short, record, bar)
