@@ -261,7 +261,7 @@ def evaluate(env: PushEnv, policy, states: torch.Tensor) -> dict:
     success = torch.zeros(env.num_envs, dtype=torch.bool)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(env.horizon):
-            out = env.step(policy(td))
+            out = env.step(policy(td).set("_step", alive.clone()))  # finished episodes are not pushed
             nxt = out["next"]
             length += alive.float()
             ret += nxt["reward"][:, 0] * alive

@@ -2,7 +2,8 @@
 
 ``_step`` is a function of the input TensorDict (its ``"state"``, ``"step_count"`` and
 ``"action"``), so stepping any batch of states, as forward replay does, is exactly what a rollout
-does. The env owns its random generator and its reset pool: collectors never pass states into
+does; TorchRL's partial-step mask ``"_step"`` pushes only its rows (evaluation steps only the
+episodes still running). The env owns its random generator and its reset pool: collectors never pass states into
 ``reset``, so the share of episodes that start from given states (RTG, RCG, Backplay) is decided
 here.
 """
@@ -199,20 +200,26 @@ class PushEnv(EnvBase):
         if not torch.isfinite(state).all():
             bad = (~torch.isfinite(state)).flatten(1).any(1).nonzero().flatten().tolist()
             raise ValueError(f"'state' must be finite; NaN or inf in batch elements {bad}")
+        n = self.num_envs
         action = tensordict.get("action").cpu()
+        # TorchRL's partial step: only the rows of "_step" push; the others keep their state and flags
+        rows = tensordict.get("_step", torch.ones(n, dtype=torch.bool)).reshape(n).cpu()
         if self.action_mode == "discrete":
-            out = self.dynamics.discrete(state, *decode_discrete(action.reshape(self.num_envs), self.task.num_objects))
+            out = self.dynamics.discrete(state[rows], *decode_discrete(action.reshape(n)[rows], self.task.num_objects))
         else:
-            action = self._checked_continuous(action)
-            out = self.dynamics.continuous(state, action[:, :2].double(), action[:, 2:].double())
-        moved = (out.state[:, 1:, :2] - state[:, 1:, :2]).norm(dim=-1)
-        success = self.task.reward(out.state)[:, None]
-        terminated = success | self.outside(out.state)[:, None] if self.terminate_outside else success
-        steps = tensordict.get("step_count").cpu() + 1
-        truncated = (steps >= self.horizon) & ~terminated
-        self._current = out.state
-        return self._output(out.state, steps, moved, out.valid[:, None], terminated, truncated,
-                            reward=success.to(torch.float32))
+            action = self._checked_continuous(action)[rows]
+            out = self.dynamics.continuous(state[rows], action[:, :2].double(), action[:, 2:].double())
+        next_state, valid = state.clone(), torch.ones(n, 1, dtype=torch.bool)
+        next_state[rows], valid[rows, 0] = out.state, out.valid
+        moved = (next_state[:, 1:, :2] - state[:, 1:, :2]).norm(dim=-1)
+        success = self.task.reward(next_state)[:, None] & rows[:, None]
+        terminated = success | self.outside(next_state)[:, None] if self.terminate_outside else success
+        steps = tensordict.get("step_count").cpu() + rows[:, None]
+        kept = lambda key: tensordict.get(key, torch.zeros(n, 1, dtype=torch.bool)).cpu()  # noqa: E731
+        terminated = torch.where(rows[:, None], terminated, kept("terminated"))
+        truncated = torch.where(rows[:, None], (steps >= self.horizon) & ~terminated, kept("truncated"))
+        self._current = next_state
+        return self._output(next_state, steps, moved, valid, terminated, truncated, reward=success.to(torch.float32))
 
     def _output(self, state, steps, moved, valid, terminated, truncated, reward=None) -> TensorDict:
         data = {

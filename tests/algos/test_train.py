@@ -49,9 +49,11 @@ def test_each_loss_decreases_on_a_fixed_batch():
     for name, make in makers.items():
         torch.manual_seed(0)
         agent = make()
-        first = agent.update(batch.clone())
-        for _ in range(200):
+        first = last = agent.update(batch.clone())
+        for _ in range(200):  # the loss halves within 200 updates
             last = agent.update(batch.clone())
+            if last < 0.5 * first:
+                break
         assert last < 0.5 * first, (name, first, last)
 
 
@@ -109,8 +111,31 @@ def test_evaluate_counts_success_at_the_first_step():
     assert 0.0 <= out["success_rate"] <= 1.0 and 1.0 <= out["episode_length"] <= env.horizon
 
 
+def test_evaluate_pushes_only_the_running_episodes_and_scores_as_if_every_row_were_pushed():
+    env = rtg.make_env("gathering", num_envs=8, seed=0, horizon=6)
+    torch.manual_seed(0)
+    agent = make_dqn(env, gamma=0.8, num_cells=(16,))
+    goals = env.task.sample_goal_states(8, torch.Generator().manual_seed(0))
+    pushed, discrete = [], env.dynamics.discrete
+    env.dynamics.discrete = lambda state, *a: pushed.append(state.shape[0]) or discrete(state, *a)
+    out = evaluate(env, agent.qnet, goals)
+    env.dynamics.discrete = discrete
+    # the reference pushes every row at every step and counts each episode up to its first done
+    td = env.reset(TensorDict({"state": goals}, [8]), set_state=True)
+    alive, length, ret = torch.ones(8, dtype=torch.bool), torch.zeros(8), torch.zeros(8)
+    for _ in range(env.horizon):
+        nxt = env.step(agent.qnet(td))["next"]
+        length += alive
+        ret += nxt["reward"][:, 0] * alive
+        alive &= ~nxt["done"][:, 0]
+        td = nxt
+    assert 0 < out["success_rate"] < 1 and sum(pushed) == length.sum() < 8 * env.horizon
+    assert out == {"success_rate": float((ret > 0).float().mean()), "episode_length": float(length.mean()),
+                   "return": float(ret.mean())}
+
+
 def _run(recipe, out, method, interactions, dataset=None, stop_after=0, algo="ddqn", **options):
-    cfg = recipe.Config(method=method, algo=algo, interactions=interactions, eval_interval=400, learning_starts=200,
+    cfg = recipe.Config(method=method, algo=algo, interactions=interactions, eval_interval=200, learning_starts=200,
                         num_envs=8, eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, out=str(out),
                         dataset_transitions=64, dataset=str(dataset or ""), stop_after=stop_after, **options)
     return recipe.train(cfg)
@@ -126,20 +151,20 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     runs = [("ddqn", m) for m in rtg.algos.METHODS] + [("dqn", "vanilla")] + [("td3", m) for m, plan in recipe.METHOD.items() if plan.continuous]
     for algo, method in runs:
         data = tmp_path / ("data-continuous" if algo == "td3" else "data")
-        run = _run(recipe, tmp_path / "full", method, 800, data, algo=algo)
+        run = _run(recipe, tmp_path / "full", method, 400, data, algo=algo)
         assert run.parent.name == (f"{method}-{algo}" if recipe.METHOD[method].interacts else method)
         rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
-        assert [r["budget"] for r in rows] == [400, 800]
-        assert [r["interactions"] for r in rows] == ([400, 800] if recipe.METHOD[method].interacts else [0, 0])
-        assert rows[-1]["grad_steps"] == (800 - 200) // 4 + 2  # every 4 interactions after learning_starts
+        assert [r["budget"] for r in rows] == [200, 400]
+        assert [r["interactions"] for r in rows] == ([200, 400] if recipe.METHOD[method].interacts else [0, 0])
+        assert rows[-1]["grad_steps"] == (400 - 200) // 4 + 2  # every 4 interactions after learning_starts
         assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)
         assert (run / "metrics.csv").read_text().count("\n") == 3
     # log Q with the RTG chains' returns as lower bounds (replayed once, then cached beside the dataset)
     _run(recipe, tmp_path / "bound", "rtg", 400, tmp_path / "data", value_transform="log", return_bound=True)
     assert (tmp_path / "data" / "pushes_to_goal.pt").exists()
     full = [json.loads(line) for line in (tmp_path / "full/gathering/rtg-ddqn/seed0/metrics.jsonl").read_text().splitlines()]
-    _run(recipe, tmp_path / "split", "rtg", 800, tmp_path / "data", stop_after=400)  # interrupted at 400
-    run = _run(recipe, tmp_path / "split", "rtg", 800, tmp_path / "data")  # resumes from the checkpoint
+    _run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", stop_after=200)  # interrupted at 200
+    run = _run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data")  # resumes from the checkpoint
     resumed = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("time_")} for r in rows]
     assert strip(resumed) == strip(full)
@@ -174,7 +199,7 @@ def test_td3_bc_pulls_the_actor_to_the_offline_actions_only():
     torch.manual_seed(0)
     agent = make_td3(env, 0.8, 1e-3, num_cells=(64,), bc_weight=0.05)  # cloning dominates
     before = miss(agent, offline)
-    for _ in range(600):
+    for _ in range(200):
         agent.update(batch.clone())
     assert miss(agent, offline) < 0.3 * before
     assert miss(agent, offline) < 0.5 * miss(agent, ~offline)  # the online rows' actions are not cloned

@@ -86,6 +86,22 @@ def test_rewards_and_flags_follow_the_task():
     assert torch.allclose(nxt["object_displacement"], moved)
 
 
+def test_a_partial_step_pushes_only_its_rows_and_the_others_keep_their_state_and_flags():
+    env = rtg.make_env("gathering", num_envs=8, seed=2)
+    goal = env.task.sample_goal_states(8, torch.Generator().manual_seed(0))
+    td = env.reset(TensorDict({"state": goal}, [8]), set_state=True)
+    td["action"] = torch.randint(48, (8,), generator=torch.Generator().manual_seed(1))
+    td["terminated"] = td["done"] = torch.tensor([[True], [False]]).repeat(4, 1)  # rows 0, 2, ... ended before
+    rows = torch.tensor([False, True]).repeat(4)
+    full = env.step(td.clone())["next"]
+    part = env.step(td.clone().set("_step", rows))["next"]
+    for key in ("state", "observation", "reward", "done", "terminated", "truncated", "step_count", "push_valid"):
+        assert torch.equal(part[key][rows], full[key][rows]), key
+    assert torch.equal(part["state"][~rows], goal[~rows]) and (part["step_count"][~rows] == 0).all()
+    assert not part["reward"][~rows].any() and not part["object_displacement"][~rows].any()
+    assert part["terminated"][~rows].all() and part["done"][~rows].all()  # their flags are the input's
+
+
 def test_terminate_outside_ends_the_episode_without_reward_when_an_object_leaves_the_workspace():
     env = rtg.make_env("gathering", num_envs=8, seed=0, terminate_outside=True, workspace=4.0)
     start = env.task.sample_initial_states(8, torch.Generator().manual_seed(3))

@@ -102,25 +102,24 @@ def test_stage_jacobians_match_finite_differences():
 
 
 def test_reversing_a_forward_push_recovers_a_predecessor_that_replays_exactly():
-    # isolated pushes of object 1 (the unit square) from five start poses; the solver is local, so with
-    # contact friction one of the five (seed 1: the shot's start angle settles on a wrong branch) is missed
+    # isolated pushes of object 1 (the unit square) from five start poses, reversed in one batch; the solver is
+    # local, so with contact friction one of the five (seed 1: the shot's start angle settles on a wrong branch)
+    # is missed
     for physics, backend, least in (({"friction": 0.0}, "torch", 5), ({"friction": 0.0}, "compiled", 5),
                                     ({}, "torch", 4), ({}, "compiled", 4)):
-        recovered = 0
-        for seed in range(1, 6):
-            env, s0, s1 = _isolated_push(physics, seed=seed)
-            out = ReverseSimulator(env, backend=backend).reverse(s1, torch.tensor([0]))
-            if not bool(out["converged"][0]):
-                continue
-            recovered += 1
-            assert STATUS[int(out["status"][0])] == "converged"
-            assert float(out["constraint_violation"][0]) <= 1e-9
-            assert float(out["gap"][0]) < 1e-6  # (not necessarily s0: a push can have several predecessors)
-            # the replayed transition is env.step from prev_state, bit for bit
-            td = env.reset(TensorDict({"state": out["prev_state"]}, [1]), set_state=True)
-            td["action"] = torch.tensor([0])
-            assert torch.equal(env.step(td)["next", "state"], out["replayed_state"])
-        assert recovered >= least, (physics, backend, recovered)
+        env = rtg.make_env("gathering", num_envs=5, seed=0, physics=physics)
+        pushed = torch.cat([_isolated_push(physics, seed=seed)[2] for seed in range(1, 6)])
+        out = ReverseSimulator(env, backend=backend).reverse(pushed, torch.zeros(5, dtype=torch.long))
+        ok = out["converged"]
+        assert int(ok.sum()) >= least, (physics, backend, ok.tolist())
+        assert all(STATUS[int(k)] == "converged" for k in out["status"][ok])
+        assert (out["constraint_violation"][ok] <= 1e-9).all()
+        assert (out["gap"][ok] < 1e-6).all()  # (not necessarily s0: a push can have several predecessors)
+        # the replayed transition is env.step from prev_state, bit for bit
+        replay = rtg.make_env("gathering", num_envs=int(ok.sum()), seed=0, physics=physics)
+        td = replay.reset(TensorDict({"state": out["prev_state"][ok]}, [replay.num_envs]), set_state=True)
+        td["action"] = torch.zeros(replay.num_envs, dtype=torch.long)
+        assert torch.equal(replay.step(td)["next", "state"], out["replayed_state"][ok])
 
 
 def test_a_sampled_push_is_reversed_as_the_discrete_push_and_its_action_replays_exactly():
