@@ -33,7 +33,7 @@ import torch
 
 import rtg
 from rtg.machine import machine_info
-from rtg.sim.scenes import PARKED
+from rtg.sim.placement import PARKED
 
 
 def end_angles(env, body: int, start_angles: torch.Tensor, *, angle: float) -> torch.Tensor:

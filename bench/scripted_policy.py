@@ -22,11 +22,10 @@ import time
 import torch
 
 import rtg
-from rtg.algos import push_home
+from rtg.algos import TABLE2_GAMMA, push_home
 from task_results import write_task_rows
 
 TASKS = ("gathering", "sorting")
-GAMMA = {"gathering": 0.8, "sorting": 0.9}  # Table 2
 
 
 def rollout(task: str, episodes: int, seed: int) -> dict:
@@ -48,7 +47,7 @@ def rollout(task: str, episodes: int, seed: int) -> dict:
     wall = time.perf_counter() - t0
     done = length[success]
     q = done.quantile(torch.tensor([0.5, 0.9])).tolist() if done.numel() else [math.nan, math.nan]
-    gamma = GAMMA[task]
+    gamma = TABLE2_GAMMA[task]
     return {"task": task, "episodes": episodes, "success_rate": success.double().mean().item(),
             "length_median": q[0], "length_mean": done.mean().item(), "length_q90": q[1], "gamma": gamma,
             "discounted_return_at_median_length": gamma ** q[0], "wall_s": wall}

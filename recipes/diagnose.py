@@ -29,7 +29,7 @@ import torch
 from tensordict import TensorDict
 
 import rtg
-from rtg.algos import LogValueDQNLoss, home_directions, make_dqn
+from rtg.algos import TABLE2_GAMMA, LogValueDQNLoss, home_directions, make_dqn
 from rtg.search import load_dataset
 
 
@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> None:
     if cfg["algo"] not in ("dqn", "ddqn"):
         parser.error(f"{args.checkpoint} is a {cfg['algo']} run; the diagnosis reads DQN / DDQN checkpoints")
     task = cfg["task"]
-    gamma = cfg["gamma"] if cfg["gamma"] >= 0 else {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}[task]
+    gamma = cfg["gamma"] if cfg["gamma"] not in (None, -1.0) else TABLE2_GAMMA[task]  # (-1.0: an older run's)
     extra = {"terminate_outside": cfg.get("terminate_outside", False)}
     env = rtg.make_env(task, num_envs=cfg["eval_episodes"], seed=cfg["eval_seed"], **extra)
     agent = make_dqn(env, gamma, num_cells=[int(h) for h in cfg["hidden"].split(",")],
@@ -128,7 +128,7 @@ def main(argv: list[str] | None = None) -> None:
           f"summed distance outside at failure {greedy['summed_distance_outside_at_failure']:.1f}")
     gen = torch.Generator().manual_seed(args.seed)
     probe = {"p(s0)": direction_probe(env.task, agent, env.task.sample_initial_states(args.probe_states, gen))}
-    data = load_dataset(cfg["dataset"] or f"data/{task}", task)
+    data = load_dataset(cfg["dataset"] or f"data/{task}", task)  # (None, or "" in an older run)
     rows = data[torch.randperm(data.batch_size[0], generator=gen)[:args.probe_states]]
     probe["rtg dataset"] = direction_probe(env.task, agent, rows["state"])
     report["direction_probe"] = probe

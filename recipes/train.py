@@ -36,6 +36,7 @@ import dataclasses
 import io
 import json
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,7 +44,7 @@ import torch
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, VALUE_TRANSFORMS,
+from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, TABLE2_GAMMA, VALUE_TRANSFORMS,
                        StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql,
                        make_dqn, make_td3, random_transitions, rcg_stages, scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
@@ -53,8 +54,9 @@ from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_meta
 from rtg.search.dataset import is_complete
 from rtg.search.figures import chain
 
-GAMMA = {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}  # Table 2
 DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # App. D, object shifts in U(±δ)²
+# what the run.json of runs made before None meant "the task's default" hold for it
+LEGACY_DEFAULTS = {"gamma": -1.0, "domain_randomization": -1.0, "dataset": ""}
 ALGOS = ("dqn", "ddqn", "td3")
 
 
@@ -114,7 +116,7 @@ class Config:
     seed: int = 0
     interactions: int = 350_000  # Table 2 (400k for ArtManip)
     num_envs: int = 32  # (not in the paper) envs stepped at once; 4x fewer calls than 8 for the same interactions
-    gamma: float = -1.0  # -1: Table 2's value for the task
+    gamma: float | None = None  # None: Table 2's value for the task
     lr: float = 5e-5
     batch_size: int = 512
     buffer_size: int = 1_500_000
@@ -133,11 +135,11 @@ class Config:
     priority_beta: float = 0.4  # PER importance-weight exponent
     offline_fraction: float = 0.5
     reset_fraction: float = 0.5
-    domain_randomization: float = -1.0  # rtg_dr; -1: App. D's value for the task
+    domain_randomization: float | None = None  # rtg_dr; None: App. D's value for the task
     terminate_outside: bool = False  # end an episode when an object leaves the workspace (not in the paper)
     curriculum_threshold: float = 0.5  # rcg / backplay: success rate that advances a stage
     curriculum_window: int = 100  # rcg / backplay: finished episodes that rate is taken over
-    dataset: str = ""  # default data/<task> (data/<task>-continuous for td3)
+    dataset: str | None = None  # None: data/<task> (data/<task>-continuous for td3)
     dataset_transitions: int = 49_144  # generated when the dataset is missing (scripted: always)
     eval_interval: int = 25_000
     eval_episodes: int = 100
@@ -156,6 +158,7 @@ def parse(argv: list[str] | None = None) -> Config:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Config):
         kind = f.type if isinstance(f.type, type) else eval(f.type)  # noqa: S307 (field annotations only)
+        kind = next(k for k in typing.get_args(kind) if k is not type(None)) if typing.get_args(kind) else kind
         if kind is bool:
             parser.add_argument(f"--{f.name.replace('_', '-')}", action="store_true")
         else:
@@ -189,10 +192,10 @@ def validate(cfg: Config) -> None:
             raise ValueError(f"{flag(name)} must be in [0, 1], got {getattr(cfg, name)!r}")
     if not (cfg.lr > 0 and cfg.priority_alpha >= 0 and cfg.max_grad_norm >= 0 and cfg.bc_weight >= 0):
         raise ValueError("--lr must be > 0, and --priority-alpha, --max-grad-norm and --bc-weight >= 0")
-    if not (cfg.gamma == -1.0 or 0.0 < cfg.gamma <= 1.0):
-        raise ValueError(f"--gamma must be in (0, 1], or -1 for Table 2's value of the task, got {cfg.gamma!r}")
-    if not (cfg.domain_randomization == -1.0 or cfg.domain_randomization >= 0.0):
-        raise ValueError("--domain-randomization must be >= 0, or -1 for App. D's value, "
+    if not (cfg.gamma is None or 0.0 < cfg.gamma <= 1.0):
+        raise ValueError(f"--gamma must be in (0, 1] (left out: Table 2's value of the task), got {cfg.gamma!r}")
+    if not (cfg.domain_randomization is None or cfg.domain_randomization >= 0.0):
+        raise ValueError("--domain-randomization must be >= 0 (left out: App. D's value of the task), "
                          f"got {cfg.domain_randomization!r}")
     hidden = cfg.hidden.split(",")
     if not all(h.strip().isdigit() and int(h) > 0 for h in hidden):
@@ -221,6 +224,7 @@ def differing_options(saved: dict, cfg: Config) -> list[str]:
     """The options in which a saved run's config differs from ``cfg`` (options added since take their
     defaults). What does not change what is learned may differ: where the run stops (``stop_after``),
     where its folder is (``out``: a run moved elsewhere resumes) and whether it reports to wandb."""
+    saved = {k: None if k in LEGACY_DEFAULTS and v == LEGACY_DEFAULTS[k] else v for k, v in saved.items()}
     saved = dataclasses.asdict(Config()) | saved
     return [f"--{k.replace('_', '-')} {saved[k]!r} (now {v!r})" for k, v in dataclasses.asdict(cfg).items()
             if k not in ("stop_after", "out", "wandb") and saved.get(k) != v]
@@ -269,11 +273,11 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
     precision, reason = _claim(run, cfg)
     tqdm.write(f"{run}: training in {precision} ({reason})")
     torch.manual_seed(cfg.seed)
-    gamma = GAMMA[cfg.task] if cfg.gamma < 0 else cfg.gamma
+    gamma = TABLE2_GAMMA[cfg.task] if cfg.gamma is None else cfg.gamma
     mode = "continuous" if cfg.algo == "td3" else "discrete"
     shifts = {"terminate_outside": cfg.terminate_outside}
     if cfg.method == "rtg_dr":
-        shifts["domain_randomization"] = (DOMAIN_RANDOMIZATION[cfg.task] if cfg.domain_randomization < 0
+        shifts["domain_randomization"] = (DOMAIN_RANDOMIZATION[cfg.task] if cfg.domain_randomization is None
                                           else cfg.domain_randomization)
     env = rtg.make_env(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed, action_mode=mode, **shifts)
     eval_env = rtg.make_env(cfg.task, num_envs=cfg.eval_episodes, seed=cfg.eval_seed, action_mode=mode, **shifts)

@@ -3,14 +3,15 @@ and the baselines: curricula (RCG, Backplay), offline learners (BC, discrete CQL
 
 from rtg.algos.baselines import home_directions, iher_rewards, push_home, random_transitions, scripted_transitions
 from rtg.algos.curricula import StartCurriculum, backplay_stages, rcg_stages
-from rtg.algos.dqn import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, PRECISIONS, RETURN_BOUND_KEY, VALUE_TRANSFORMS,
-                           DQNAgent, LogValueDQNLoss, evaluate, make_dqn, q_network)
+from rtg.algos.dqn import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, PRECISIONS, RETURN_BOUND_KEY, TABLE2_GAMMA,
+                           VALUE_TRANSFORMS, DQNAgent, LogValueDQNLoss, evaluate, make_dqn, q_network)
 from rtg.algos.networks import BFloat16Hidden, ObjectQNetwork
 from rtg.algos.offline import BCAgent, demonstrations, make_bc, make_cql
 from rtg.algos.td3 import TD3Agent, make_td3
 
 __all__ = [
-    "ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS", "BCAgent",
+    "ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_BOUND_KEY", "TABLE2_GAMMA", "VALUE_TRANSFORMS",
+    "BCAgent",
     "BFloat16Hidden", "DQNAgent",
     "LogValueDQNLoss", "ObjectQNetwork", "StartCurriculum", "TD3Agent", "backplay_stages", "demonstrations",
     "evaluate", "home_directions", "iher_rewards", "make_bc", "make_cql", "make_dqn", "make_td3", "push_home",

@@ -23,18 +23,19 @@ from rtg.algos.networks import BFloat16Hidden, ObjectQNetwork
 from rtg.algos.q_step import RETURN_BOUND_KEY, QStep, log_value_target
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_BOUND_KEY", "VALUE_TRANSFORMS",
-           "DQNAgent", "LogValueDQNLoss", "evaluate", "make_dqn", "q_network"]
+__all__ = ["ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_BOUND_KEY", "TABLE2_GAMMA",
+           "VALUE_TRANSFORMS", "DQNAgent", "LogValueDQNLoss", "evaluate", "make_dqn", "q_network"]
 
+LOSS_FUNCTIONS = ("l2", "smooth_l1")
+VALUE_TRANSFORMS = ("none", "log")
+ARCHITECTURES = ("mlp", "objects")
+PRECISIONS = ("float32", "bfloat16")
+TABLE2_GAMMA = {"gathering": 0.8, "sorting": 0.9, "artmanip": 0.9}  # the paper's discount of each task
 # rtg: the RTG dataset in the mixed replay and the reset pool; vanilla: online data only; iher: online
 # data with the implicit-HER reward; random: like rtg with random-policy transitions instead; rtg_dr:
 # rtg with domain-randomised initial states; rcg, backplay: start-state curricula (rtg.algos.curricula);
 # bc, cql: offline on the RTG data (rtg.algos.offline); scripted: like rtg with push-home demonstrations
 # from p(s0) instead (a data ablation: rtg.algos.scripted_transitions)
-LOSS_FUNCTIONS = ("l2", "smooth_l1")
-VALUE_TRANSFORMS = ("none", "log")
-ARCHITECTURES = ("mlp", "objects")
-PRECISIONS = ("float32", "bfloat16")
 METHODS = ("rtg", "vanilla", "iher", "random", "rtg_dr", "rcg", "backplay", "bc", "cql", "scripted")
 
 

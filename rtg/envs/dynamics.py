@@ -19,9 +19,9 @@ from rtg.sim import Simulator, drive_pusher, pusher_start
 from rtg.sim.box2d import Box2DWorld
 from rtg.sim.push import pusher_overlaps
 
-__all__ = ["BACKENDS", "Box2DDynamics", "NativeDynamics", "PushOutcome", "decode_discrete"]
+__all__ = ["DYNAMICS_BACKENDS", "Box2DDynamics", "NativeDynamics", "PushOutcome", "decode_discrete"]
 
-BACKENDS = ("native", "box2d")
+DYNAMICS_BACKENDS = ("native", "box2d")
 DIRECTIONS = 8
 
 

@@ -19,7 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from rtg.envs.dynamics import BACKENDS, DIRECTIONS, Box2DDynamics, NativeDynamics, decode_discrete
+from rtg.envs.dynamics import DIRECTIONS, DYNAMICS_BACKENDS, Box2DDynamics, NativeDynamics, decode_discrete
 from rtg.envs.render import render_state
 from rtg.envs.tasks import Task
 from rtg.sim import Simulator
@@ -89,8 +89,8 @@ class PushEnv(EnvBase):
         _integer_at_least(num_envs=(num_envs, 1), horizon=(horizon, 1), substeps=(substeps, 1))
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend not in DYNAMICS_BACKENDS:
+            raise ValueError(f"backend must be one of {DYNAMICS_BACKENDS}, got {backend!r}")
         for name, value in (("push_stride", push_stride), ("workspace", workspace)):
             if not isinstance(value, numbers.Real) or not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")

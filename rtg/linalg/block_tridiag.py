@@ -25,9 +25,9 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["METHODS", "block_tridiag_solve", "block_tridiag_matmul"]
+__all__ = ["SOLVE_METHODS", "block_tridiag_solve", "block_tridiag_matmul"]
 
-METHODS = ("auto", "thomas", "cyclic")
+SOLVE_METHODS = ("auto", "thomas", "cyclic")
 
 
 def block_tridiag_solve(
@@ -102,8 +102,8 @@ def _check(diag, lower, rhs, upper, method, shift, refine, coupling):
     if coupling is not None and not (isinstance(coupling, tuple) and len(coupling) == 2
                                      and all(isinstance(c, slice) for c in coupling)):
         raise ValueError(f"coupling must be a (rows, cols) pair of slices or None, got {coupling!r}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method not in SOLVE_METHODS:
+        raise ValueError(f"method must be one of {SOLVE_METHODS}, got {method!r}")
     if not isinstance(refine, int) or refine < 0:
         raise ValueError(f"refine must be an integer >= 0, got {refine!r}")
     if diag.ndim < 3 or diag.shape[-1] != diag.shape[-2]:

@@ -38,11 +38,11 @@ class HingeCoordinates:
 
     Args:
         scene: the scene; each hinge's first body must be placed before its second, i.e. the
-            hinges, in order, form trees grown from their roots (as :func:`rtg.sim.scenes.hinged_chain`).
+            hinges, in order, form trees grown from their roots (as :func:`rtg.sim.catalog.hinged_chain`).
 
     Example:
         >>> import torch
-        >>> from rtg.sim.scenes import hinged_chain
+        >>> from rtg.sim.catalog import hinged_chain
         >>> coords = HingeCoordinates(hinged_chain(3, length=1.0))
         >>> coords.size                                   # root (x, y, θ) and two link angles
         5
@@ -145,7 +145,7 @@ def shoot(forward: Forward, z: torch.Tensor, end: torch.Tensor, iterations: int 
 
     Example:
         >>> import torch
-        >>> from rtg.sim.scenes import hinged_chain
+        >>> from rtg.sim.catalog import hinged_chain
         >>> coords = HingeCoordinates(hinged_chain(2))
         >>> template = torch.zeros(1, 3, 3, dtype=torch.float64)
         >>> def forward(z, rows):  # a made-up push: the chain slides 1 along x

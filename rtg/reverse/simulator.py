@@ -17,13 +17,12 @@ from tensordict import TensorDict
 
 from rtg.envs.dynamics import decode_discrete
 from rtg.envs.push_env import PushEnv
-from rtg.reverse.sqp import STATUS as SQP_STATUS
-from rtg.reverse.sqp import SQPOptions, StagedProblem, solve_sqp
+from rtg.reverse.sqp import SQP_STATUS, SQPOptions, StagedProblem, solve_sqp
 from rtg.reverse.shooting import HingeCoordinates, shoot
 from rtg.reverse.trajectory import PushTrajectory
 from rtg.sim import drive_pusher, pusher_start
 from rtg.sim.geometry import wrap_angle
-from rtg.sim.scenes import PARKED, overlapping_pairs
+from rtg.sim.placement import PARKED, overlapping_pairs
 
 __all__ = ["STATUS", "ReverseSimulator"]
 

@@ -27,9 +27,9 @@ import torch
 
 from rtg.linalg import block_tridiag_solve
 
-__all__ = ["STATUS", "SQPOptions", "SQPResult", "StagedProblem", "solve_sqp"]
+__all__ = ["SQP_STATUS", "SQPOptions", "SQPResult", "StagedProblem", "solve_sqp"]
 
-STATUS = ("converged", "infeasible", "iteration_cap")
+SQP_STATUS = ("converged", "infeasible", "iteration_cap")
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class SQPOptions:
 
 class SQPResult(NamedTuple):
     v: torch.Tensor  # (B, S, n) solution (or last iterate)
-    status: torch.Tensor  # (B,) index into STATUS
+    status: torch.Tensor  # (B,) index into SQP_STATUS
     iterations: torch.Tensor  # (B,)
     violation: torch.Tensor  # (B,) ‖E‖∞ at the returned iterate
     history: list[torch.Tensor]  # ‖E‖∞ per iteration, (B,) each
@@ -97,10 +97,10 @@ def solve_sqp(problem: StagedProblem, v0: torch.Tensor, options: SQPOptions = SQ
     """
     B = v0.shape[0]
     v = v0.clone()
-    status = torch.full((B,), STATUS.index("iteration_cap"), dtype=torch.long)
+    status = torch.full((B,), SQP_STATUS.index("iteration_cap"), dtype=torch.long)
     iterations = torch.zeros(B, dtype=torch.long)
     running = torch.ones(B, dtype=torch.bool) if active is None else active.clone()
-    status[~running] = STATUS.index("infeasible")
+    status[~running] = SQP_STATUS.index("infeasible")
     eta = torch.ones(B, dtype=v.dtype)
     rho = torch.full((B,), options.damping, dtype=v.dtype)
     best = torch.full((B,), torch.inf, dtype=v.dtype)
@@ -117,7 +117,7 @@ def solve_sqp(problem: StagedProblem, v0: torch.Tensor, options: SQPOptions = SQ
     free = (~problem.pinned).to(v.dtype)
     for _ in range(options.max_iterations):
         done = running & (violation <= options.tolerance)
-        status[done], running = STATUS.index("converged"), running & ~done
+        status[done], running = SQP_STATUS.index("converged"), running & ~done
         if not running.any():
             break
         idx = running.nonzero().squeeze(-1)
@@ -148,11 +148,11 @@ def solve_sqp(problem: StagedProblem, v0: torch.Tensor, options: SQPOptions = SQ
             violation[idx] > options.tolerance)
         # stalled within ε_c: stiff rows stop improving at their rounding floor, which is not infeasibility
         at_floor = c1 <= options.feasibility_bound
-        status[idx[stalled]] = torch.where(at_floor[stalled], STATUS.index("converged"), STATUS.index("infeasible"))
+        status[idx[stalled]] = torch.where(at_floor[stalled], SQP_STATUS.index("converged"), SQP_STATUS.index("infeasible"))
         running[idx[stalled]] = False
     done = running & (violation <= options.tolerance)
-    status[done] = STATUS.index("converged")
-    _polish(problem, v, violation, (status == STATUS.index("converged")).nonzero().squeeze(-1), options)
+    status[done] = SQP_STATUS.index("converged")
+    _polish(problem, v, violation, (status == SQP_STATUS.index("converged")).nonzero().squeeze(-1), options)
     return SQPResult(v, status, iterations, violation, history)
 
 

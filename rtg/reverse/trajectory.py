@@ -41,8 +41,8 @@ import torch
 
 from rtg.reverse.compiled import compiled_model, stage_residuals, trajectory_overlaps
 from rtg.sim import Simulator, pusher_start
-from rtg.sim.push import BACKENDS, compiled_applies, tracking_control
-from rtg.sim.scenes import overlapping_pairs
+from rtg.sim.push import PUSH_BACKENDS, compiled_applies, tracking_control
+from rtg.sim.placement import overlapping_pairs
 from rtg.sim.terms.kinematics import world_offset
 
 __all__ = ["PushTrajectory", "StageJacobians"]
@@ -81,8 +81,8 @@ class PushTrajectory:
             raise ValueError("the reverse push trajectory needs a quasi_static simulator (paper App. E)")
         if (body is None) == (start is None):
             raise ValueError("give exactly one of body (discrete push) or start (continuous push)")
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend not in PUSH_BACKENDS:
+            raise ValueError(f"backend must be one of {PUSH_BACKENDS}, got {backend!r}")
         if backend == "compiled" and not compiled_applies(sim):
             raise ValueError("backend 'compiled' needs what the compiled forward push needs (quasi_static, "
                              "float64, CPU, 'ipc' barrier, exact Hessian)")

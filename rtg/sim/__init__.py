@@ -9,7 +9,8 @@ from rtg.sim.geometry import Polygon, polygons_overlap, rectangle, regular_polyg
 from rtg.sim.newton import NewtonInfo, NewtonOptions
 from rtg.sim.push import PushResult, drive_pusher, push, pusher_start
 from rtg.sim.scene import Hinge, Scene
-from rtg.sim.scenes import hinged_chain, mixed_scene, random_placements
+from rtg.sim.catalog import hinged_chain, mixed_scene
+from rtg.sim.placement import random_placements
 from rtg.sim.simulator import MODES, ResidualJacobians, Simulator
 
 __all__ = [

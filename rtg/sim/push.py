@@ -26,12 +26,12 @@ from rtg.sim.simulator import Simulator
 from rtg.sim.terms.body import damping, inertia
 
 __all__ = [
-    "BACKENDS", "PushResult", "compiled_applies", "push", "drive_pusher", "pusher_overlaps", "pusher_start",
+    "PUSH_BACKENDS", "PushResult", "compiled_applies", "push", "drive_pusher", "pusher_overlaps", "pusher_start",
     "tracking_control",
 ]
 
 _MAX_RAW = 10.0  # |raw control| at saturation: tanh(10) = 1 - 4e-9
-BACKENDS = ("auto", "torch", "compiled")
+PUSH_BACKENDS = ("auto", "torch", "compiled")
 
 
 def compiled_applies(sim: Simulator) -> bool:
@@ -243,8 +243,8 @@ def drive_pusher(
     """
     if int(substeps) != substeps or substeps < 1:
         raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend not in PUSH_BACKENDS:
+        raise ValueError(f"backend must be one of {PUSH_BACKENDS}, got {backend!r}")
     compiled = compiled_applies(sim)
     if backend == "compiled" and not compiled:
         raise ValueError("backend 'compiled' needs a quasi_static float64 simulator on the CPU with the 'ipc' "

@@ -134,10 +134,19 @@ def test_evaluate_pushes_only_the_running_episodes_and_scores_as_if_every_row_we
                    "return": float(ret.mean())}
 
 
+def test_a_run_saved_when_minus_one_and_empty_meant_the_task_default_is_the_same_run():
+    recipe = _recipe()
+    cfg = recipe.Config()
+    saved = {f.name: getattr(cfg, f.name) for f in recipe.dataclasses.fields(cfg)}
+    saved |= {"gamma": -1.0, "domain_randomization": -1.0, "dataset": ""}
+    assert recipe.differing_options(saved, cfg) == []
+    assert recipe.differing_options(saved | {"gamma": 0.5}, cfg) == ["--gamma 0.5 (now None)"]
+
+
 def _run(recipe, out, method, interactions, dataset=None, stop_after=0, algo="ddqn", **options):
     cfg = recipe.Config(method=method, algo=algo, interactions=interactions, eval_interval=200, learning_starts=200,
                         num_envs=8, eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, out=str(out),
-                        dataset_transitions=64, dataset=str(dataset or ""), stop_after=stop_after, **options)
+                        dataset_transitions=64, dataset=str(dataset) if dataset else None, stop_after=stop_after, **options)
     return recipe.train(cfg)
 
 

@@ -11,7 +11,7 @@ from rtg.reverse.sqp import StagedProblem, solve_sqp
 from rtg.search import GAP_TOLERANCE
 from rtg.sim import pusher_start
 from rtg.sim.push import tracking_control
-from rtg.sim.scenes import PARKED
+from rtg.sim.placement import PARKED
 from tests.reverse.pushes import chain_pushes
 
 f64 = torch.float64

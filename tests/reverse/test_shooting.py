@@ -9,7 +9,8 @@ from rtg.reverse.shooting import HingeCoordinates, shoot
 from rtg.sim import drive_pusher, pusher_start
 from rtg.sim.geometry import rectangle
 from rtg.sim.scene import Hinge, Scene
-from rtg.sim.scenes import hinge_separation, hinged_chain, pusher_polygon
+from rtg.sim.catalog import hinged_chain, pusher_polygon
+from rtg.sim.placement import hinge_separation
 from tests.reverse.pushes import chain_pushes
 
 f64 = torch.float64

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from rtg.sim import NewtonOptions, Simulator, push
-from rtg.sim.scenes import hinged_chain, mixed_scene, overlapping_pairs, random_placements
+from rtg.sim.catalog import hinged_chain, mixed_scene
+from rtg.sim.placement import overlapping_pairs, random_placements
 
 f64 = torch.float64
 

@@ -6,7 +6,8 @@ import torch
 
 from rtg.sim import NewtonOptions, Simulator, push
 from rtg.sim.problem import StepProblem
-from rtg.sim.scenes import hinge_separation, hinged_chain
+from rtg.sim.catalog import hinged_chain
+from rtg.sim.placement import hinge_separation
 from rtg.sim.terms.kinematics import world_offset
 
 f64 = torch.float64

@@ -7,7 +7,8 @@ import torch
 
 from rtg.sim import Scene, Simulator, drive_pusher, polygons_overlap, push, pusher_start, rectangle, regular_polygon
 
-from rtg.sim.scenes import hinge_separation, hinged_chain, mixed_scene, overlapping_pairs, random_placements
+from rtg.sim.catalog import hinged_chain, mixed_scene
+from rtg.sim.placement import hinge_separation, overlapping_pairs, random_placements
 
 f64 = torch.float64
 

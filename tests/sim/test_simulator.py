@@ -7,7 +7,8 @@ import torch
 
 from rtg.sim import NewtonOptions, Scene, Simulator, rectangle, regular_polygon
 
-from rtg.sim.scenes import mixed_scene, overlapping_pairs, random_placements
+from rtg.sim.catalog import mixed_scene
+from rtg.sim.placement import overlapping_pairs, random_placements
 
 f64 = torch.float64
 

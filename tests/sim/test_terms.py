@@ -14,7 +14,7 @@ from rtg.sim.terms.contact import contact_stencils
 from rtg.sim.terms.mollifier import friction_mollifier
 from rtg.sim.terms.two_point import friction_stencils, hinge_stencils
 
-from rtg.sim.scenes import hinged_chain, mixed_scene
+from rtg.sim.catalog import hinged_chain, mixed_scene
 
 f64 = torch.float64
 

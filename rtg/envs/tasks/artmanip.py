@@ -10,7 +10,7 @@ import torch
 from rtg.envs.goal_geometry import rigid_align
 from rtg.envs.tasks.base import GoalRegion, Task, positive, uniform_in_disc
 from rtg.sim import Scene
-from rtg.sim.scenes import hinged_chain
+from rtg.sim.catalog import hinged_chain
 
 __all__ = ["ArtManip", "chain_poses"]
 

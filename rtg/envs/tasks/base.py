@@ -15,7 +15,8 @@ from typing import NamedTuple
 import torch
 
 from rtg.sim import Scene, Simulator
-from rtg.sim.scenes import PARKED, hinge_separation, mixed_scene, overlapping_pairs, random_placements
+from rtg.sim.catalog import mixed_scene
+from rtg.sim.placement import PARKED, hinge_separation, overlapping_pairs, random_placements
 
 __all__ = ["HINGE_TOLERANCE", "GoalRegion", "ScatteredObjects", "Task", "uniform_in_disc"]
 

@@ -8,7 +8,7 @@ import torch
 
 from rtg.envs.goal_geometry import min_enclosing_circle
 from rtg.envs.tasks.base import GoalRegion, ScatteredObjects, positive, uniform_in_disc
-from rtg.sim.scenes import place_bodies
+from rtg.sim.placement import place_bodies
 
 __all__ = ["Gathering"]
 

@@ -1,8 +1,8 @@
-"""Ready-made scenes and collision-free random placements (used by the demo, benchmarks and tests).
+"""Collision-free random placements of a scene's bodies and the overlap and hinge checks they rest on.
 
 Example:
     >>> import torch
-    >>> from rtg.sim import Simulator
+    >>> from rtg.sim import Simulator, mixed_scene
     >>> sim = Simulator(mixed_scene())
     >>> s = random_placements(sim, 4, torch.Generator().manual_seed(0))
     >>> tuple(s.shape)
@@ -16,50 +16,13 @@ from collections.abc import Callable
 
 import torch
 
-from rtg.sim.geometry import Polygon, polygons_overlap, rectangle, regular_polygon, transform_points
-from rtg.sim.scene import Hinge, Scene
+from rtg.sim.geometry import polygons_overlap, transform_points
+from rtg.sim.scene import Scene
 from rtg.sim.terms.kinematics import world_offset
 
-__all__ = [
-    "hinge_separation",
-    "PARKED",
-    "hinged_chain",
-    "mixed_scene",
-    "overlapping_pairs",
-    "place_bodies",
-    "pusher_polygon",
-    "random_placements",
-]
+__all__ = ["PARKED", "hinge_separation", "overlapping_pairs", "place_bodies", "random_placements"]
 
 PARKED = (50.0, 50.0)  # where the pusher waits between pushes: far from every object
-
-
-def pusher_polygon(radius: float = 0.25, density: float = 50.0) -> Polygon:
-    """The pusher: a heavy 12-gon (heavy so that it tracks its path when it meets resistance)."""
-    return regular_polygon(12, radius, density=density)
-
-
-def mixed_scene() -> Scene:
-    """The pusher and six mixed convex objects: square, 12-gon disk, triangle, bar, pentagon, quad."""
-    return Scene([
-        pusher_polygon(),
-        rectangle(1.0, 1.0),
-        regular_polygon(12, 0.55),
-        regular_polygon(3, 0.7),
-        rectangle(1.4, 0.7),
-        regular_polygon(5, 0.6),
-        Polygon([[-0.5, -0.3], [0.6, -0.4], [0.4, 0.5], [-0.4, 0.35]]),
-    ])
-
-
-def hinged_chain(links: int = 6, length: float = 0.9, width: float = 0.4) -> Scene:
-    """The pusher and ``links`` boxes hinged end to end along the x axis (rest poses given)."""
-    bodies = [pusher_polygon()] + [rectangle(length, width) for _ in range(links)]
-    rest = torch.zeros(links + 1, 3, dtype=torch.float64)
-    rest[0, :2] = torch.tensor([0.0, 5.0])
-    rest[1:, 0] = torch.arange(links, dtype=torch.float64) * length
-    joints = [Hinge(k, k + 1, ((k - 0.5) * length, 0.0)) for k in range(1, links)]
-    return Scene(bodies, joints, rest_poses=rest)
 
 
 def hinge_separation(scene: Scene, state: torch.Tensor) -> torch.Tensor:
@@ -128,7 +91,7 @@ def place_bodies(
 
     Example:
         >>> import torch
-        >>> from rtg.sim import Simulator
+        >>> from rtg.sim import Simulator, mixed_scene
         >>> sim = Simulator(mixed_scene())
         >>> disc = lambda k, m, g: torch.randn(m, 2, generator=g, dtype=torch.float64)
         >>> s = place_bodies(sim, 3, torch.Generator().manual_seed(0), disc)
