@@ -40,7 +40,7 @@ def _stages(poses, q, disp, model, params, order, value, d_next, d_cur, d_q):
     """
     bsz, h, n = poses.shape[0], poses.shape[1] - 1, poses.shape[2]
     dt, kd = params[0], params[1]
-    mass, moment, slip = model[2], model[3], model[13]
+    mass, moment, slip = model.mass, model.moment, model.friction_slip
     max_fric = max_friction_stencils(model)
     for t in nb.prange(bsz * h):
         e, k = t // h, t % h

@@ -15,13 +15,16 @@ Used by :func:`rtg.sim.push` for quasi-static simulators on the CPU with the ``"
 from __future__ import annotations
 
 import math
+import weakref
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
 
-__all__ = ["compiled_model", "drive_pusher_compiled"]
+__all__ = ["CompiledModel", "compiled_model", "drive_pusher_compiled"]
 
 _JIT = dict(cache=True)
+_MODELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # simulator -> (model, params)
 
 
 @nb.njit(**_JIT)
@@ -179,7 +182,7 @@ def _broad_phase(p, model, stencils):
     """Vertex stencils ``(a, b, vertex, pair)``: vertices of body a within d̂ of the bounding circle
     of body b, for the collision pairs whose circles are within d̂ (the torch contact set at margin
     0). Fills ``stencils`` and returns their count."""
-    verts, nverts, radius, pairs, d_hat = model[0], model[1], model[4], model[5], model[15]
+    verts, nverts, radius, pairs, d_hat = model.vertices, model.num_vertices, model.radius, model.pairs, model.contact_distance
     count = 0
     for q in range(pairs.shape[0]):
         i, j = pairs[q, 0], pairs[q, 1]
@@ -302,7 +305,7 @@ def _lag_friction(p0, model, fric):
 @nb.njit(**_JIT)
 def _overlap(p, model):
     """Exact separating-axis test over the pairs whose bounding circles intersect."""
-    verts, nverts, radius, pairs = model[0], model[1], model[4], model[5]
+    verts, nverts, radius, pairs = model.vertices, model.num_vertices, model.radius, model.pairs
     for q in range(pairs.shape[0]):
         i, j = pairs[q, 0], pairs[q, 1]
         if math.hypot(p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]) >= radius[i] + radius[j]:
@@ -402,7 +405,7 @@ def _direction(hess, grad):
 def _hinge_stencils(p, model, r, jr):
     """The hinges' anchor offsets ``r (2H,)`` at poses p and their Jacobians ``jr (H, 2, 6)`` with
     respect to the pose dofs of the two hinged bodies (stencil order)."""
-    joints, anchors = model[7], model[8]
+    joints, anchors = model.joints, model.anchors
     for h in range(joints.shape[0]):
         i, j = joints[h, 0], joints[h, 1]
         ax, ay, bx, by = anchors[h, 0, 0], anchors[h, 0, 1], anchors[h, 1, 0], anchors[h, 1, 1]
@@ -413,7 +416,7 @@ def _hinge_stencils(p, model, r, jr):
 @nb.njit(**_JIT)
 def _hinge_along(jr, model, dx, along):
     """``along (2H,)``: the hinges' Jacobian applied to the step ``dx (N, 3)``."""
-    joints = model[7]
+    joints = model.joints
     for h in range(joints.shape[0]):
         for row in range(2):
             acc = 0.0
@@ -431,7 +434,7 @@ def _hinge_correction(cand, target, model, reach, r, jr, gram):
     bodies' masses and moments, that brings the anchor offsets from ``r(cand)`` to their
     linearisation ``target`` along the Newton step; skipped where some vertex would move more than
     ``reach``. ``r``, ``jr`` and ``gram`` are work arrays."""
-    joints, mass, moment, radius = model[7], model[2], model[3], model[4]
+    joints, mass, moment, radius = model.joints, model.mass, model.moment, model.radius
     n, H = cand.shape[0], joints.shape[0]
     _hinge_stencils(cand, model, r, jr)
     gram[:, :] = 0.0  # J W⁻¹ Jᵀ, from the bodies two hinges share
@@ -468,13 +471,13 @@ def _hinge_correction(cand, target, model, reach, r, jr, gram):
 def _solve_step(p0, pm, force, model, fric, nfric, options, out):
     """One quasi-static time step from p0; writes p1 into ``out``; returns (iterations, converged)."""
     max_it, tol, max_travel, max_rot, max_ls = int(options[0]), options[1], options[2], options[3], int(options[4])
-    radius = model[4]
+    radius = model.radius
     n = p0.shape[0]
     grad = np.zeros(3 * n)
     hess = np.zeros((3 * n, 3 * n))
-    hinges = model[7].shape[0] > 0 and options[5] > 0
-    r0, r = np.empty(2 * model[7].shape[0]), np.empty(2 * model[7].shape[0])
-    jr0, jr = np.empty((model[7].shape[0], 2, 6)), np.empty((model[7].shape[0], 2, 6))
+    hinges = model.joints.shape[0] > 0 and options[5] > 0
+    r0, r = np.empty(2 * model.joints.shape[0]), np.empty(2 * model.joints.shape[0])
+    jr0, jr = np.empty((model.joints.shape[0], 2, 6)), np.empty((model.joints.shape[0], 2, 6))
     along, gram = np.zeros(r0.shape[0]), np.empty((r0.shape[0], r0.shape[0]))
     # predictor 2 p0 - pm, halved until feasible
     p = p0.copy()
@@ -532,7 +535,7 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
 @nb.njit(**_JIT)
 def max_friction_stencils(model):
     """An upper bound on the lagged friction stencils of one scene (rows of its ``fric`` array)."""
-    return 2 * model[5].shape[0] * model[0].shape[1] + 1
+    return 2 * model.pairs.shape[0] * model.vertices.shape[1] + 1
 
 
 @nb.njit(**_JIT)
@@ -566,7 +569,7 @@ def _drive_batch(state, start, disp, substeps, model, params, options, out, pose
     """
     bsz, n = state.shape[0], state.shape[1]
     dt = params[0]
-    m0, i0 = model[2][0], model[3][0]
+    m0, i0 = model.mass[0], model.moment[0]
     max_fric = max_friction_stencils(model)
     for e in nb.prange(bsz):
         p0 = state[e, :, :3].copy()
@@ -601,20 +604,43 @@ def _drive_batch(state, start, disp, substeps, model, params, options, out, pose
         converged[e] = conv
 
 
-def compiled_model(sim) -> tuple[tuple, np.ndarray]:
-    """The scene and physics constants of ``sim`` as the numba kernels take them: ``(model, params)``."""
-    st, prm = sim.tensors, sim.params
-    verts = st.vertices.double().cpu().numpy()
-    nverts = st.vertex_mask.sum(1).cpu().numpy().astype(np.int64)
-    pairs = st.collision_pairs.cpu().numpy().astype(np.int64)
-    model = (verts, nverts, st.mass.double().cpu().numpy(), st.moment.double().cpu().numpy(),
-             st.radius.double().cpu().numpy(), pairs, st.pair_friction.double().cpu().numpy(),
-             st.joint_bodies.cpu().numpy().astype(np.int64).reshape(-1, 2),
-             st.joint_anchors.double().cpu().numpy().reshape(-1, 2, 2),
-             prm.dt, prm.damping, prm.contact_stiffness, prm.contact_distance**2, prm.friction_slip,
-             prm.joint_stiffness, prm.contact_distance)
-    params = np.array([prm.dt, prm.damping, prm.force_bound, prm.torque_bound])
-    return model, params
+class CompiledModel(NamedTuple):
+    """The scene and physics constants of a simulator as the numba kernels take them (float64 / int64 arrays)."""
+
+    vertices: np.ndarray  # (N, V, 2) body-frame polygons, padded
+    num_vertices: np.ndarray  # (N,)
+    mass: np.ndarray  # (N,)
+    moment: np.ndarray  # (N,)
+    radius: np.ndarray  # (N,) bounding circles
+    pairs: np.ndarray  # (P, 2) collision pairs
+    pair_friction: np.ndarray  # (P,) friction coefficient of each pair
+    joints: np.ndarray  # (H, 2) hinged bodies
+    anchors: np.ndarray  # (H, 2, 2) their anchors, body frames
+    dt: float
+    damping: float
+    contact_stiffness: float
+    squared_distance: float  # ŝ = d̂²: the barrier acts on squared distances below it
+    friction_slip: float
+    joint_stiffness: float
+    contact_distance: float  # d̂
+
+
+def compiled_model(sim) -> tuple[CompiledModel, np.ndarray]:
+    """``(model, params)`` of ``sim`` for the kernels, built once per simulator; ``params`` holds the
+    tracking law's constants ``(dt, damping, force bound, torque bound)``."""
+    cached = _MODELS.get(sim)
+    if cached is None:
+        st, prm = sim.tensors, sim.params
+        model = CompiledModel(
+            st.vertices.double().cpu().numpy(), st.vertex_mask.sum(1).cpu().numpy().astype(np.int64),
+            st.mass.double().cpu().numpy(), st.moment.double().cpu().numpy(), st.radius.double().cpu().numpy(),
+            st.collision_pairs.cpu().numpy().astype(np.int64), st.pair_friction.double().cpu().numpy(),
+            st.joint_bodies.cpu().numpy().astype(np.int64).reshape(-1, 2),
+            st.joint_anchors.double().cpu().numpy().reshape(-1, 2, 2),
+            float(prm.dt), float(prm.damping), float(prm.contact_stiffness), float(prm.contact_distance**2),
+            float(prm.friction_slip), float(prm.joint_stiffness), float(prm.contact_distance))
+        cached = _MODELS[sim] = (model, np.array([prm.dt, prm.damping, prm.force_bound, prm.torque_bound]))
+    return cached
 
 
 def drive_pusher_compiled(sim, state: np.ndarray, start: np.ndarray, disp: np.ndarray, substeps: int):
