@@ -246,12 +246,14 @@ def q_network(env: PushEnv, num_cells=(512, 512, 128), layer_norm: bool = False,
 
 
 @torch.no_grad()
-def evaluate(env: PushEnv, policy, states: torch.Tensor) -> dict:
+def evaluate(env: PushEnv, policy, states: torch.Tensor, skip_finished: bool = True) -> dict:
     """Episodes of ``policy`` (a greedy Q actor or a deterministic actor, run in deterministic
     exploration mode) from ``states (env.num_envs, N, 6)``: success rate, mean length and return.
 
     An episode ends at success (reward 1), at another termination (``terminate_outside``) or at
-    the env's horizon; its length counts pushes.
+    the env's horizon; its length counts pushes. Finished episodes are not pushed on (TorchRL's
+    partial step), unless ``skip_finished`` is False: the same scores, for comparison
+    (``bench/evaluation.py``).
     """
     if states.shape[0] != env.num_envs:
         raise ValueError(f"states must hold one state per env ({env.num_envs}), got {states.shape[0]}")
@@ -262,7 +264,7 @@ def evaluate(env: PushEnv, policy, states: torch.Tensor) -> dict:
     success = torch.zeros(env.num_envs, dtype=torch.bool)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(env.horizon):
-            out = env.step(policy(td).set("_step", alive.clone()))  # finished episodes are not pushed
+            out = env.step(policy(td).set("_step", alive.clone() if skip_finished else torch.ones_like(alive)))
             nxt = out["next"]
             length += alive.float()
             ret += nxt["reward"][:, 0] * alive
