@@ -17,9 +17,10 @@ progress bar counts the interactions of all runs. A run that fails is reported w
 (``<--out>/logs/``) and the others go on. ``--backend ray`` makes each run a Ray task of
 ``--threads`` CPUs (and each generation round one of one CPU), on a local Ray or on the cluster at
 ``--address``; across machines the checkout and ``--out`` must be on a shared disk. At the end it
-writes the figures, a panel per task (``<--out>/figures/<metric>.png``), each task's ``<--out>/<task>/summary.csv`` (a row per run) and
-``<--out>/summary.md``: per experiment, final success as mean ± std over seeds, a row per method
-and learner, a column per task.
+redraws, from every run on disk (not only the ones this call selected), the figures, a panel per
+task (``<--out>/figures/<metric>.png``), each task's ``<--out>/<task>/summary.csv`` (a row per run)
+and ``<--out>/summary.md``: per experiment, final success as mean ± std over seeds, a row per
+method and learner, a column per task.
 """
 
 from __future__ import annotations
@@ -214,14 +215,14 @@ def table(out: Path, runs: list[Run], budgets: dict[str, int]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_results(out: Path, runs: list[Run], experiments: list[str], interactions: int | None) -> None:
+def write_results(out: Path, interactions: int | None) -> None:
     """The figures (a panel per task, ``<out>/figures/<metric>.png``), each task's ``summary.csv`` and
-    ``<out>/summary.md``: one table of final success per experiment."""
-    tasks = sorted({r.task for r in runs}, key=TASKS.index)
+    ``<out>/summary.md`` (a table of final success per experiment) of every run on disk under ``out``,
+    whichever of them this call trained."""
     panels: dict[str, dict] = {}
-    for task in tasks:
+    for task in TASKS:
         panels[task], rows = {}, []
-        for learner in sorted({r.learner for r in runs if r.task == task}):
+        for learner in (learner for learner in LEARNERS if (out / learner / task).is_dir()):
             found, folders = read_runs(out / learner / task)
             panels[task] |= {f"{name} ({learner})": seeds for name, seeds in found.items()}
             rows += [[learner, *row] for row in summary_rows(found, folders)]
@@ -235,14 +236,15 @@ def write_results(out: Path, runs: list[Run], experiments: list[str], interactio
         (out / "figures").mkdir(exist_ok=True)
         for metric in METRICS:
             draw(panels, metric, out / "figures" / f"{metric}.png")
-    budgets = {t: interactions or BUDGET[t] for t in tasks}
-    seeds = sorted({r.seed for r in runs})
+    seeds = sorted({int(p.name[4:]) for p in out.glob("*/*/*/seed*") if p.name[4:].isdigit()})
     sections = []
-    for name in experiments:
-        declared = set(EXPERIMENTS[name][1](tasks, seeds))
-        sections.append(f"## {name}: {EXPERIMENTS[name][0]}\n\nFinal success, mean ± std over the seeds at the "
-                        f"budget ({', '.join(f'{t} {b:,}' for t, b in budgets.items())} interactions; seeds in "
-                        f"brackets).\n\n" + table(out, [r for r in runs if r in declared], budgets))
+    for name, (about, declare) in EXPERIMENTS.items():
+        runs = [r for r in declare(list(TASKS), seeds) if last_row(r.folder(out))]
+        if runs:
+            budgets = {t: interactions or BUDGET[t] for t in sorted({r.task for r in runs}, key=TASKS.index)}
+            sections.append(f"## {name}: {about}\n\nFinal success, mean ± std over the seeds at the budget "
+                            f"({', '.join(f'{t} {b:,}' for t, b in budgets.items())} interactions; seeds in "
+                            f"brackets).\n\n" + table(out, runs, budgets))
     (out / "summary.md").write_text("\n".join(sections))
 
 
@@ -333,7 +335,7 @@ def main() -> None:
         bar.set_postfix(running=len(running), pending=len(pending), failed=len(failed))
     bar.close()
 
-    write_results(args.out, runs, args.experiment, interactions)
+    write_results(args.out, interactions)
     print(f"wrote {args.out / 'summary.md'}; {len(failed)} run(s) failed" + "".join(
         f"\n  {r.learner} {r.task} {r.name} seed {r.seed}: {why}" for r, why in failed.items()))
     if failed:

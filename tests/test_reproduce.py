@@ -36,8 +36,9 @@ def test_reproduce_runs_once_skips_finished_runs_and_reports_conflicts(tmp_path)
     stamp = {name: (folder / "metrics.jsonl").stat().st_mtime_ns for name, folder in runs.items()}
     again = _reproduce(tmp_path, "--dry-run")
     assert again.stdout.count(": finished") == 2, again.stdout
-    assert _reproduce(tmp_path).returncode == 0
+    assert _reproduce(tmp_path, "--methods", "bc").returncode == 0
     assert stamp == {name: (folder / "metrics.jsonl").stat().st_mtime_ns for name, folder in runs.items()}
+    assert "| cql (best) | " in (tmp_path / "results" / "summary.md").read_text()  # all runs on disk, not the call's
 
     saved = json.loads((runs["bc"] / "run.json").read_text())
     saved["config"]["lr"] = 1e-3  # now the folder holds a run with other options
