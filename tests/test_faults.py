@@ -75,7 +75,7 @@ def test_generate_killed_mid_write_and_mid_round_resumes_to_the_uninterrupted_da
 def test_train_killed_mid_checkpoint_between_evaluations_and_after_an_evaluation_resumes_to_the_same_metrics(tmp_path):
     data = tmp_path / "data"
     generate_dataset(data, "gathering", transitions=50, breadth=1, depth=1, pairs=1, progress=False)
-    options = dict(task="gathering", method="rtg", interactions=1600, eval_interval=400, learning_starts=200,
+    options = dict(task="gathering", method="rtg", interactions=800, eval_interval=200, learning_starts=200,
                    num_envs=8, eval_episodes=8, hidden="32", batch_size=32, buffer_size=2000, dataset=data)
     recipe = _recipe()
     reference = recipe.train(recipe.Config(**{**options, "dataset": str(data)}, out=str(tmp_path / "reference")))
@@ -85,17 +85,17 @@ def test_train_killed_mid_checkpoint_between_evaluations_and_after_an_evaluation
     evaluations = lambda: len(metrics.read_text().splitlines()) if metrics.exists() else 0  # noqa: E731
     seen: list[float] = []
 
-    def later_between_evaluations() -> bool:  # a second after the third evaluation: mid-training
+    def later_between_evaluations() -> bool:  # 0.3 s after the third evaluation: mid-training
         if evaluations() >= 3 and not seen:
             seen.append(time.monotonic())
-        return bool(seen) and time.monotonic() - seen[0] > 1.0
+        return bool(seen) and time.monotonic() - seen[0] > 0.3
 
     killed = [_kill_when(command, lambda: (run / "checkpoint.tmp").exists()),  # mid checkpoint write
               _kill_when(command, lambda: evaluations() >= 2),  # an evaluation written, its checkpoint not yet
               _kill_when(command, later_between_evaluations)]
     assert killed[1:] == [True, True]
     subprocess.run(command, cwd=ROOT, check=True, capture_output=True)
-    assert _rows(run) == _rows(reference) and [r["budget"] for r in _rows(run)] == [400, 800, 1200, 1600]
+    assert _rows(run) == _rows(reference) and [r["budget"] for r in _rows(run)] == [200, 400, 600, 800]
 
 
 def test_a_folder_of_another_run_is_refused_naming_the_option_and_nothing_in_it_changes(tmp_path):
