@@ -75,15 +75,17 @@ def draw(panels: dict[str, dict[str, dict[int, list[dict]]]], metric: str, path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False, sharey=True)  # one scale
+    names = sorted({name for runs in panels.values() for name in runs})
+    colour = dict(zip(names, plt.rcParams["axes.prop_cycle"].by_key()["color"] * len(names)))  # one per method
     for ax, (title, runs) in zip(axes[0], panels.items(), strict=True):
         for name, seeds in sorted(runs.items()):
             x, mean, std, n = curve(seeds, metric)
             full = n == len(seeds)
             last = int(np.flatnonzero(full)[-1]) if full.any() else 0
             extra = "" if full.all() else f", all to {x[last]:,}"
-            (line,) = ax.plot(x[:last + 1], mean[:last + 1], label=f"{name} ({len(seeds)} seed"
-                              f"{'s' if len(seeds) > 1 else ''}{extra})")
+            label = f"{name} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''}{extra})"
+            (line,) = ax.plot(x[:last + 1], mean[:last + 1], marker=".", color=colour[name], label=label)
             ax.plot(x[last:], mean[last:], color=line.get_color(), linestyle="--")
             ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.set_title(title)
@@ -91,6 +93,7 @@ def draw(panels: dict[str, dict[str, dict[int, list[dict]]]], metric: str, path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
     axes[0][0].set_ylabel(metric.replace("_", " "))
+    axes[0][0].set_ylim(bottom=0)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
