@@ -27,7 +27,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import rtg
-from rtg.algos import make_dqn
+from rtg.algos import TABLE2_GAMMA, make_dqn
 from rtg.search import generate_dataset
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -66,7 +66,7 @@ def main() -> None:
     # one greedy episode of the RTG agent, rendered
     env = rtg.make_env("gathering", num_envs=1, seed=args.seed)
     ckpt = torch.load(runs / "gathering" / "rtg-ddqn" / f"seed{args.seed}" / "checkpoint.pt", weights_only=False)
-    agent = make_dqn(env, gamma=0.8, double=True, precision=ckpt["precision"], **AGENT)
+    agent = make_dqn(env, gamma=TABLE2_GAMMA["gathering"], double=True, precision=ckpt["precision"], **AGENT)
     agent.load_state_dict(ckpt["agent"])
     start = env.task.sample_initial_states(1, torch.Generator().manual_seed(args.seed + 7))
     td = env.reset(TensorDict({"state": start}, [1]), set_state=True)
