@@ -205,7 +205,8 @@ class PushEnv(EnvBase):
         # TorchRL's partial step: only the rows of "_step" push; the others keep their state and flags
         rows = tensordict.get("_step", torch.ones(n, dtype=torch.bool)).reshape(n).cpu()
         if self.action_mode == "discrete":
-            out = self.dynamics.discrete(state[rows], *decode_discrete(action.reshape(n)[rows], self.task.num_objects))
+            body, angle = decode_discrete(action.reshape(n), self.task.num_objects)  # (every row's action checked)
+            out = self.dynamics.discrete(state[rows], body[rows], angle[rows])
         else:
             action = self._checked_continuous(action)[rows]
             out = self.dynamics.continuous(state[rows], action[:, :2].double(), action[:, 2:].double())
