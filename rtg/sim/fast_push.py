@@ -186,15 +186,17 @@ def _broad_phase(p, model, stencils):
     count = 0
     for q in range(pairs.shape[0]):
         i, j = pairs[q, 0], pairs[q, 1]
-        if math.hypot(p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]) - radius[i] - radius[j] >= d_hat:
+        cx, cy, reach = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], radius[i] + radius[j] + d_hat
+        if cx * cx + cy * cy >= reach * reach:  # (squared distances: math.hypot costs a sixth of a push)
             continue
         for way in range(2):
             a, b = (i, j) if way == 0 else (j, i)
             ca, sa = math.cos(p[a, 2]), math.sin(p[a, 2])
+            rb = radius[b] + d_hat
             for v in range(nverts[a]):
-                wx = ca * verts[a, v, 0] - sa * verts[a, v, 1] + p[a, 0]
-                wy = sa * verts[a, v, 0] + ca * verts[a, v, 1] + p[a, 1]
-                if math.hypot(wx - p[b, 0], wy - p[b, 1]) - radius[b] < d_hat:
+                wx = ca * verts[a, v, 0] - sa * verts[a, v, 1] + p[a, 0] - p[b, 0]
+                wy = sa * verts[a, v, 0] + ca * verts[a, v, 1] + p[a, 1] - p[b, 1]
+                if wx * wx + wy * wy < rb * rb:
                     stencils[count, 0], stencils[count, 1], stencils[count, 2], stencils[count, 3] = a, b, v, q
                     count += 1
     return count
@@ -222,8 +224,22 @@ def _friction(p, fric, nfric, slip, grad, hess, order, g6, h6):
 
 
 @nb.njit(**_JIT)
+def _energy_scratch(model):
+    """Work arrays of :func:`_energy_into`: a stencil's gradient, Hessian and Jacobian, and the contact stencils."""
+    return (np.empty(6), np.zeros((6, 6)), np.empty((2, 6)),
+            np.empty((2 * model.pairs.shape[0] * model.vertices.shape[1], 4), dtype=np.int64))
+
+
+@nb.njit(**_JIT)
 def _energy(p, p0, force, model, fric, nfric, grad, hess, order):
     """Ψ at poses p (N, 3), accumulating the gradient and exact Hessian when ``order`` asks."""
+    return _energy_into(p, p0, force, model, fric, nfric, grad, hess, order, _energy_scratch(model))
+
+
+@nb.njit(**_JIT)
+def _energy_into(p, p0, force, model, fric, nfric, grad, hess, order, scratch):
+    """:func:`_energy` with its work arrays ``scratch`` (:func:`_energy_scratch`) passed in, for the Newton loop."""
+    g6, h6, jac, stencils = scratch
     (verts, nverts, mass, moment, radius, pairs, pair_mu, joints, anchors,
      dt, kd, kappa, s_hat, slip, jk, d_hat) = model
     n = p.shape[0]
@@ -249,10 +265,6 @@ def _energy(p, p0, force, model, fric, nfric, grad, hess, order):
         value -= force[a] * p[0, a]
         if order >= 1:
             grad[a] -= force[a]
-    g6 = np.empty(6)
-    h6 = np.zeros((6, 6))
-    jac = np.empty((2, 6))
-    stencils = np.empty((2 * pairs.shape[0] * verts.shape[1], 4), dtype=np.int64)
     for k in range(_broad_phase(p, model, stencils)):  # contact barrier
         a, b, v = stencils[k, 0], stencils[k, 1], stencils[k, 2]
         e = _contact(p, a, b, verts[a, v, 0], verts[a, v, 1], verts, nverts, kappa, s_hat, grad, hess, order, g6, h6, jac)
@@ -308,7 +320,8 @@ def _overlap(p, model):
     verts, nverts, radius, pairs = model.vertices, model.num_vertices, model.radius, model.pairs
     for q in range(pairs.shape[0]):
         i, j = pairs[q, 0], pairs[q, 1]
-        if math.hypot(p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]) >= radius[i] + radius[j]:
+        cx, cy, reach = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], radius[i] + radius[j]
+        if cx * cx + cy * cy >= reach * reach:
             continue
         wi = np.empty((nverts[i], 2))
         wj = np.empty((nverts[j], 2))
@@ -322,9 +335,7 @@ def _overlap(p, model):
             m = w.shape[0]
             for e in range(m):
                 e1 = e + 1 if e + 1 < m else 0
-                ex, ey = w[e1, 0] - w[e, 0], w[e1, 1] - w[e, 1]
-                ln = math.hypot(ex, ey)
-                nx, ny = ey / ln, -ex / ln
+                nx, ny = w[e1, 1] - w[e, 1], w[e, 0] - w[e1, 0]  # an outward normal (unnormalised)
                 amin, amax, bmin, bmax = np.inf, -np.inf, np.inf, -np.inf
                 for v in range(wi.shape[0]):
                     d = wi[v, 0] * nx + wi[v, 1] * ny
@@ -474,6 +485,7 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
     radius = model.radius
     n = p0.shape[0]
     grad = np.zeros(3 * n)
+    scratch = _energy_scratch(model)
     hess = np.zeros((3 * n, 3 * n))
     hinges = model.joints.shape[0] > 0 and options[5] > 0
     r0, r = np.empty(2 * model.joints.shape[0]), np.empty(2 * model.joints.shape[0])
@@ -484,11 +496,11 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
     t = 1.0
     for _ in range(4):
         cand = p0 + t * (p0 - pm)
-        if np.isfinite(_energy(cand, p0, force, model, fric, nfric, grad, hess, 0)) and not _overlap(cand, model):
+        if np.isfinite(_energy_into(cand, p0, force, model, fric, nfric, grad, hess, 0, scratch)) and not _overlap(cand, model):
             p = cand
             break
         t *= 0.5
-    value = _energy(p, p0, force, model, fric, nfric, grad, hess, 2)
+    value = _energy_into(p, p0, force, model, fric, nfric, grad, hess, 2, scratch)
     iterations = 0
     converged = False
     eps = np.finfo(np.float64).eps
@@ -519,7 +531,7 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
             cand = p + alpha * dx
             if hinges:
                 cand = _hinge_correction(cand, r0 + alpha * along, model, alpha * disp, r, jr, gram)
-            trial = _energy(cand, p0, force, model, fric, nfric, grad, hess, 0)
+            trial = _energy_into(cand, p0, force, model, fric, nfric, grad, hess, 0, scratch)
             if np.isfinite(trial) and trial <= value + 1e-4 * alpha * slope + noise and not _overlap(cand, model):
                 accepted = True
                 break
@@ -527,7 +539,7 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
         if not accepted:  # stalled: keep the last feasible iterate, not converged
             break
         p = cand
-        value = _energy(p, p0, force, model, fric, nfric, grad, hess, 2)
+        value = _energy_into(p, p0, force, model, fric, nfric, grad, hess, 2, scratch)
     out[:, :] = p
     return iterations, converged
 
