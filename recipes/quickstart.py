@@ -4,10 +4,10 @@
 
 1. generates a small RTG dataset by beam search backwards from goal states (``recipes/generate.py``),
 2. trains Double DQN with it (``--method rtg``) and without it (``--method vanilla``) for
-   ``--interactions`` each (``recipes/train.py``; the paper trains for 350k), with the settings that
-   learn within this budget: log Q and the object network of width 32 (``--value-transform log
-   --network objects --hidden 32``; the paper's MLP and TD loss need far more interactions, see
-   results/archive/README.md),
+   ``--interactions`` each (``recipes/train.py``; the paper trains for 350k), with the recipe's
+   default learner, which learns within this budget: log Q and the object network of width 32
+   (``--preset best``; the paper's MLP and TD loss, ``--preset paper``, need far more interactions,
+   see results/archive/README.md),
 3. plots both learning curves (``recipes/plot.py``) and renders one greedy episode of the RTG
    agent as a GIF.
 Takes a few minutes on two CPU cores; every step resumes if interrupted.
@@ -33,8 +33,6 @@ from rtg.search import generate_dataset
 sys.path.insert(0, str(Path(__file__).parent))
 from train import Config, train  # noqa: E402  (the training recipe beside this file)
 
-AGENT = {"value_transform": "log", "architecture": "objects", "num_cells": (32,)}  # make_dqn's names for train's flags
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -56,8 +54,7 @@ def main() -> None:
     for method in ("rtg", "vanilla"):
         cfg = Config(task="gathering", algo="ddqn", method=method, seed=args.seed, interactions=args.interactions,
                      eval_interval=args.interactions // 4, eval_episodes=50, learning_starts=1000,
-                     value_transform=AGENT["value_transform"], network=AGENT["architecture"],
-                     hidden=",".join(map(str, AGENT["num_cells"])), dataset=str(data), out=str(runs))
+                     dataset=str(data), out=str(runs))
         run = train(cfg)
         print(f"{method}-ddqn: {(run / 'metrics.csv').read_text().splitlines()[-1]}")
     subprocess.run([sys.executable, str(Path(__file__).parent / "plot.py"), "--runs", str(runs / "gathering")],
@@ -66,7 +63,10 @@ def main() -> None:
     # one greedy episode of the RTG agent, rendered
     env = rtg.make_env("gathering", num_envs=1, seed=args.seed)
     ckpt = torch.load(runs / "gathering" / "rtg-ddqn" / f"seed{args.seed}" / "checkpoint.pt", weights_only=False)
-    agent = make_dqn(env, gamma=TABLE2_GAMMA["gathering"], double=True, precision=ckpt["precision"], **AGENT)
+    learner = ckpt["config"]  # (the options the run was trained with, the preset's filled in)
+    agent = make_dqn(env, gamma=TABLE2_GAMMA["gathering"], double=True, precision=ckpt["precision"],
+                     value_transform=learner["value_transform"], architecture=learner["network"],
+                     num_cells=[int(h) for h in learner["hidden"].split(",")])
     agent.load_state_dict(ckpt["agent"])
     start = env.task.sample_initial_states(1, torch.Generator().manual_seed(args.seed + 7))
     td = env.reset(TensorDict({"state": start}, [1]), set_state=True)

@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
 from plot import METRICS, SUMMARY_COLUMNS, budget, draw, label, read_runs, summary_rows  # noqa: E402  (recipes)
-from train import METHOD, Config, differing_options, run_name, validate  # noqa: E402
+from train import METHOD, PRESETS, Config, differing_options, run_name, validate  # noqa: E402
 
 from rtg.search import read_metadata  # noqa: E402
 from rtg.search.dataset import is_complete  # noqa: E402
@@ -55,18 +55,11 @@ DATASETS = {  # the generation command of each task's RTG dataset (recipes/gener
     "sorting": ["--transitions", "67793"],
     "artmanip": ["--transitions", "89905", "--pairs", "2", "--patience", "2"],
 }
-LEARNERS = {  # recipe options of each learner, per algorithm ("best": log Q needs Double DQN)
-    "paper": {"ddqn": {}, "dqn": {}},  # Table 2: MLP [512, 512, 128], TD loss
-    "best": {"ddqn": {"value_transform": "log", "network": "objects", "hidden": "32"},
-             "dqn": {"network": "objects", "hidden": "32"}},
-}
-
-
 @dataclass(frozen=True)
 class Run:
     """One training run of ``recipes/train.py``."""
 
-    learner: str  # a key of LEARNERS: the folder its runs share
+    learner: str  # a --preset of recipes/train.py (PRESETS): the folder its runs share
     task: str
     algo: str  # "dqn" | "ddqn"
     method: str  # recipes/train.py --method
@@ -77,10 +70,9 @@ class Run:
         return run_name(self.method, self.algo)
 
     def config(self, out: Path, interactions: int | None = None) -> Config:
-        learner = LEARNERS[self.learner][self.algo] if METHOD[self.method].interacts else {}
-        return Config(task=self.task, algo=self.algo, method=self.method, seed=self.seed,
+        return Config(task=self.task, algo=self.algo, method=self.method, seed=self.seed, preset=self.learner,
                       interactions=interactions or BUDGET[self.task], dataset=f"data/{self.task}",
-                      out=str(out / self.learner), **learner)
+                      out=str(out / self.learner))
 
     def folder(self, out: Path) -> Path:
         return out / self.learner / self.task / self.name / f"seed{self.seed}"
@@ -222,7 +214,7 @@ def write_results(out: Path, interactions: int | None) -> None:
     panels: dict[str, dict] = {}
     for task in TASKS:
         panels[task], rows = {}, []
-        for learner in (learner for learner in LEARNERS if (out / learner / task).is_dir()):
+        for learner in (learner for learner in PRESETS if (out / learner / task).is_dir()):
             found, folders = read_runs(out / learner / task)
             panels[task] |= {f"{name} ({learner})": seeds for name, seeds in found.items()}
             rows += [[learner, *row] for row in summary_rows(found, folders)]
@@ -255,7 +247,7 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--methods", nargs="+", metavar="NAME",
                         help="only the runs of these methods, named as their folders (e.g. rtg-ddqn vanilla-ddqn bc)")
-    parser.add_argument("--learners", nargs="+", choices=tuple(LEARNERS), help="only the runs of these learners")
+    parser.add_argument("--learners", nargs="+", choices=tuple(PRESETS), help="only the runs of these learners")
     parser.add_argument("--jobs", type=int, help="training runs side by side (default: 2; on Ray, its CPUs / --threads)")
     parser.add_argument("--backend", choices=("local", "ray"), default="local",
                         help="ray: each run (and each generation round) a Ray task (pip install -e '.[ray]')")

@@ -24,8 +24,11 @@ it is touched), ``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one 
 a checkpoint after every evaluation (the run resumes from it when started again with the same
 options; killed at any moment, a resumed run gives the uninterrupted run's metrics) and, with
 ``--wandb``, an offline W&B run. ``--precision auto`` trains in bfloat16 only where the CPU has
-native bf16 units (:func:`rtg.machine.choose_precision`); the log says which and why. Every
-default below is the paper's value where it gives one.
+native bf16 units (:func:`rtg.machine.choose_precision`); the log says which and why.
+``--preset`` picks the Q learner of DQN / Double DQN: ``best`` (the default), the learner the
+results support (log Q with the object network of width 32, ``results/README.md``), or ``paper``,
+Table 2's (the MLP [512, 512, 128] and the TD loss); ``--value-transform``, ``--network`` and
+``--hidden`` override it one by one. Every other default is the paper's value where it gives one.
 """
 
 from __future__ import annotations
@@ -58,6 +61,13 @@ DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # Ap
 # what the run.json of runs made before None meant "the task's default" hold for it
 LEGACY_DEFAULTS = {"gamma": -1.0, "domain_randomization": -1.0, "dataset": ""}
 ALGOS = ("dqn", "ddqn", "td3")
+PAPER_LEARNER = {"value_transform": "none", "network": "mlp", "hidden": "512,512,128"}  # Table 2
+# the Q learner of each --preset, per algorithm (log Q needs Double DQN); TD3, BC and CQL have the paper's MLP
+PRESETS = {
+    "best": {"ddqn": {"value_transform": "log", "network": "objects", "hidden": "32"},
+             "dqn": {"value_transform": "none", "network": "objects", "hidden": "32"}},
+    "paper": {"ddqn": PAPER_LEARNER, "dqn": PAPER_LEARNER},
+}
 
 
 @dataclass(frozen=True)
@@ -128,7 +138,8 @@ class Config:
     target_update_interval: int = 2_500  # gradient steps (10k interactions)
     loss: str = "l2"  # "l2" | "smooth_l1" (DQN / DDQN TD loss)
     max_grad_norm: float = 0.0  # > 0: clip the gradient norm (DQN / DDQN)
-    value_transform: str = "none"  # "none" | "log": DDQN learns log Q (rtg.algos.LogValueDQNLoss)
+    preset: str = "best"  # the Q learner: "best" | "paper" (PRESETS; the three options below override it)
+    value_transform: str | None = None  # "none" | "log": DDQN learns log Q (rtg.algos.LogValueDQNLoss); None: the preset's
     floor_pushes: int = 0  # log Q: values below gamma^floor_pushes are not told apart (0: the horizon)
     return_bound: bool = False  # RTG rows learn toward at least the return of their replayed chain (log Q only)
     priority_alpha: float = 0.6  # PER exponent of both replay sides (0: uniform sampling)
@@ -144,14 +155,24 @@ class Config:
     eval_interval: int = 25_000
     eval_episodes: int = 100
     eval_seed: int = 12_345
-    hidden: str = "512,512,128"
-    network: str = "mlp"  # DQN / DDQN: "mlp" (the paper's) | "objects" (one head shared by all objects)
+    hidden: str | None = None  # comma-separated layer widths; None: the preset's
+    network: str | None = None  # DQN / DDQN: "mlp" (the paper's) | "objects" (one head shared by all objects); None: the preset's
     layer_norm: bool = False  # DQN / DDQN: LayerNorm after every hidden layer (RLPD's critic; not in the paper)
     precision: str = "auto"  # DQN / DDQN: "auto" | "float32" | "bfloat16" (hidden layers in bf16, output layer f32)
     bc_weight: float = 0.0  # TD3: > 0 adds TD3+BC's cloning term on the offline rows (2.5 in Fujimoto & Gu; not in the paper)
     out: str = "results"
     stop_after: int = 0  # >0: stop at the first checkpoint past this many interactions (rerun to resume)
     wandb: bool = False
+
+    def __post_init__(self):
+        """Take the learner options left at None from the preset (the paper's MLP for TD3, BC and CQL)."""
+        if self.preset not in PRESETS:
+            raise ValueError(f"--preset must be one of {tuple(PRESETS)}, got {self.preset!r}")
+        plain = self.algo == "td3" or self.method in METHOD and not METHOD[self.method].interacts
+        learner = PAPER_LEARNER if plain else PRESETS[self.preset].get(self.algo, PAPER_LEARNER)
+        for name, value in learner.items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
 
 
 def parse(argv: list[str] | None = None) -> Config:
@@ -163,8 +184,8 @@ def parse(argv: list[str] | None = None) -> Config:
             parser.add_argument(f"--{f.name.replace('_', '-')}", action="store_true")
         else:
             parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default, help="(default: %(default)s)")
-    cfg = Config(**vars(parser.parse_args(argv)))
     try:
+        cfg = Config(**vars(parser.parse_args(argv)))
         validate(cfg)
     except ValueError as error:
         parser.error(str(error))
@@ -223,11 +244,12 @@ def validate(cfg: Config) -> None:
 def differing_options(saved: dict, cfg: Config) -> list[str]:
     """The options in which a saved run's config differs from ``cfg`` (options added since take their
     defaults). What does not change what is learned may differ: where the run stops (``stop_after``),
-    where its folder is (``out``: a run moved elsewhere resumes) and whether it reports to wandb."""
+    where its folder is (``out``: a run moved elsewhere resumes), whether it reports to wandb, and the
+    preset (the learner options it fills in are compared themselves)."""
     saved = {k: None if k in LEGACY_DEFAULTS and v == LEGACY_DEFAULTS[k] else v for k, v in saved.items()}
     saved = dataclasses.asdict(Config()) | saved
     return [f"--{k.replace('_', '-')} {saved[k]!r} (now {v!r})" for k, v in dataclasses.asdict(cfg).items()
-            if k not in ("stop_after", "out", "wandb") and saved.get(k) != v]
+            if k not in ("stop_after", "out", "wandb", "preset") and saved.get(k) != v]
 
 
 def run_name(method: str, algo: str) -> str:

@@ -6,6 +6,7 @@ import math
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -141,6 +142,24 @@ def test_a_run_saved_when_minus_one_and_empty_meant_the_task_default_is_the_same
     saved |= {"gamma": -1.0, "domain_randomization": -1.0, "dataset": ""}
     assert recipe.differing_options(saved, cfg) == []
     assert recipe.differing_options(saved | {"gamma": 0.5}, cfg) == ["--gamma 0.5 (now None)"]
+
+
+def test_presets_fill_the_learner_options_left_open_and_a_saved_run_is_compared_by_them():
+    recipe = _recipe()
+    learner = lambda cfg: (cfg.value_transform, cfg.network, cfg.hidden)  # noqa: E731
+    assert learner(recipe.Config()) == ("log", "objects", "32")  # the default: the learner the results support
+    assert learner(recipe.Config(algo="dqn")) == ("none", "objects", "32")  # (log Q needs Double DQN)
+    assert learner(recipe.Config(preset="paper")) == ("none", "mlp", "512,512,128")  # Table 2
+    assert learner(recipe.Config(hidden="64")) == ("log", "objects", "64")  # a flag overrides its preset
+    assert learner(recipe.Config(algo="td3")) == learner(recipe.Config(method="cql")) == ("none", "mlp", "512,512,128")
+    with pytest.raises(ValueError, match="--preset must be one of"):
+        recipe.Config(preset="fast")
+    # a run saved before presets existed (explicit learner options, no preset) is the same run as its preset's
+    paper = recipe.Config(preset="paper")
+    saved = {k: v for k, v in recipe.dataclasses.asdict(paper).items() if k != "preset"}
+    assert recipe.differing_options(saved, paper) == []
+    assert recipe.differing_options(saved, recipe.Config()) == [
+        "--value-transform 'none' (now 'log')", "--hidden '512,512,128' (now '32')", "--network 'mlp' (now 'objects')"]
 
 
 def _run(recipe, out, method, interactions, dataset=None, stop_after=0, algo="ddqn", **options):
