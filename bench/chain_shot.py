@@ -5,7 +5,7 @@ Every action of each goal state ``task.sample_goal_states(1, seed)`` for seeds `
 setting, side by side in one process (the settings see the same machine load). Each goal state is
 paired with a target initial state (``task.sample_initial_states(1, seed + 100_000)``), as in a
 beam search: settings marked *focus* pass the search's priority (the full shot for candidates
-whose shot starts closer to the target than the goal state, ``chain_quick_give_up`` for the
+whose shot starts closer to the target than the goal state, ``ChainShotOptions.quick_give_up`` for the
 others; ``beam_search(focus_shots=True)``). Reported per setting: seconds per 48-candidate
 expansion, candidates that replay within the gap tolerance from a valid push at an admissible
 state, those of them whose predecessor ranks closer to the target than the goal state
@@ -22,7 +22,6 @@ Writes bench/results/chain_shot.json next to this file.
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import time
 from pathlib import Path
@@ -32,20 +31,20 @@ import torch
 
 import rtg
 from rtg.machine import machine_info
-from rtg.reverse import ReverseSimulator
+from rtg.reverse import ChainShotOptions, ReverseSimulator
 from rtg.search import GAP_TOLERANCE, rank
 
 from reverse import within_tolerance  # bench/reverse.py, beside this file
 
-BACK = {"chain_slides": ()}  # the back-push start alone: beam_search's reverse simulator
-QUICK = inspect.signature(ReverseSimulator).parameters["chain_quick_give_up"].default
-SETTINGS = {  # name: (ReverseSimulator settings, focus)
+BACK = {"slides": ()}  # the back-push start alone: beam_search's reverse simulator
+QUICK = ChainShotOptions().quick_give_up
+SETTINGS = {  # name: (ChainShotOptions settings, focus)
     "search: back, focus": (BACK, True),
     "back": (BACK, False),
-    "back, no give-up, focus": ({**BACK, "chain_give_up": ()}, True),
-    "back, quick rule": ({**BACK, "chain_give_up": QUICK}, False),
+    "back, no give-up, focus": ({**BACK, "give_up": ()}, True),
+    "back, quick rule": ({**BACK, "give_up": QUICK}, False),
     "default: 3 starts": ({}, False),
-    "3 starts, no give-up": ({"chain_give_up": ()}, False),
+    "3 starts, no give-up": ({"give_up": ()}, False),
 }
 
 
@@ -76,7 +75,8 @@ def main() -> None:
 
         for name, (kw, focus) in SETTINGS.items():
             t0 = time.perf_counter()
-            out = ReverseSimulator(env, **kw).reverse(states, actions, priority=priority if focus else None)
+            out = ReverseSimulator(env, chain=ChainShotOptions(**kw)).reverse(states, actions,
+                                                                           priority=priority if focus else None)
             wall = (time.perf_counter() - t0) / len(seeds)
             ok = within_tolerance(env, out)
             improving = ok & (rank(out["prev_state"], aims) < here)

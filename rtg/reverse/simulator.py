@@ -17,21 +17,17 @@ from tensordict import TensorDict
 
 from rtg.envs.dynamics import decode_discrete
 from rtg.envs.push_env import PushEnv
+from rtg.reverse.guesses import ChainShot, ChainShotOptions, InitialGuess, Priority, StraightPush
 from rtg.reverse.sqp import SQP_STATUS, SQPOptions, StagedProblem, solve_sqp
-from rtg.reverse.shooting import HingeCoordinates, shoot
 from rtg.reverse.trajectory import PushTrajectory
-from rtg.sim import drive_pusher, pusher_start
-from rtg.sim.geometry import wrap_angle
-from rtg.sim.placement import PARKED, overlapping_pairs
+from rtg.sim import pusher_start
+from rtg.sim.placement import PARKED
 
 __all__ = ["STATUS", "ReverseSimulator"]
 
 # replay(prev (b, N, 6), rows (b,)) -> {"prev_state", "replayed_state", "push_valid", ...}: the forward
 # replay of candidates `rows` of a reverse call from predecessors `prev`
 Replay = Callable[[torch.Tensor, torch.Tensor], dict]
-# priority(start (b, N, 6), rows (b,)) -> (b,) bool: which shots, starting at `start`, of candidates `rows`
-# of a reverse call are worth the full chain shot (see ReverseSimulator.reverse)
-Priority = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 # the solver's statuses, plus "saddle": the constraints hold, but some sub-step sits at a saddle of the
 # incremental potential, which the forward minimisation slides off (the replay then lands elsewhere);
@@ -55,28 +51,11 @@ class ReverseSimulator:
         backend: how the constraints are evaluated: ``"auto"``, ``"torch"`` (the differentiable
             reference) or ``"compiled"`` (the forward push's numba kernels; see
             :mod:`rtg.reverse.trajectory`).
-        settle: shooting rounds that refine the straight-push initial guess by simulating the push
-            forward with only the pushed bodies (see ``_settled``); 0 keeps the straight guess.
-            Where the scene has hinges, the guess is shot in hinge coordinates instead
-            (:func:`rtg.reverse.shooting.shoot`, see ``_shot_chains``), for up to
-            ``chain_iterations`` Levenberg–Marquardt iterations from each of ``chain_slides``
-            (fractions of the pusher travel by which the chain is slid back to start; may be empty
-            with the back push) and, with ``chain_back_push`` (discrete pushes), from where pushing
-            the given state back (the same body, the opposite direction) leaves the chain. The
-            back push alone (``chain_slides=()``, what :func:`rtg.search.beam_search` uses) takes
-            48 % of the time on 96 ArtManip forward pushes from p(s0) and recovers 53 of them
-            within the gap tolerance, against 80 (23 converged against 54). Only shots that miss
-            by at most ``chain_polish_miss`` go on to the SQP (status ``"shot_missed"``
-            otherwise): measured on 8 ArtManip goal states, every converged SQP started from a shot that missed by < 1e-5,
-            and 84 % of the SQP's iterations went to shots whose own replay landed > 0.05 away, from
-            which none converged.
-            ``chain_give_up``: ``(iteration, miss)`` pairs; a shot still missing by more than
-            ``miss`` after ``iteration`` LM iterations stops there. Measured on 16 held-out
-            ArtManip goal states (768 candidates, one thread, ``bench/chain_shot.py``): the
-            default takes 3.81 instead of 9.09 s per 48-candidate expansion, and 70 instead of 83
-            candidates replay within the gap tolerance (``()``: every shot runs until it lands
-            or stalls). ``chain_quick_give_up``: the rule for the
-            shots that a call's ``priority`` leaves out (see :meth:`reverse`).
+        settle: rounds of shooting that refine the straight-push guess in scenes without hinges
+            (:class:`~rtg.reverse.guesses.StraightPush`; 0 keeps the straight push).
+        chain: how scenes with hinges shoot the guess in hinge coordinates
+            (:class:`~rtg.reverse.guesses.ChainShotOptions`; default: its defaults).
+        guess: an :class:`~rtg.reverse.guesses.InitialGuess` to use instead of the two above.
 
     Example:
         >>> import torch, rtg
@@ -89,45 +68,24 @@ class ReverseSimulator:
     """
 
     def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float | None = None,
-                 backend: str = "auto", settle: int = 6, chain_iterations: int = 60,
-                 chain_slides: tuple[float, ...] = (1.0, 0.6), chain_back_push: bool = True,
-                 chain_polish_miss: float = 1e-3,
-                 chain_give_up: tuple[tuple[int, float], ...] = ((5, 1.5), (10, 1.0), (20, 0.5)),
-                 chain_quick_give_up: tuple[tuple[int, float], ...] = ((1, 1.0), (3, 0.5), (6, 0.1))):
+                 backend: str = "auto", settle: int = 6, chain: ChainShotOptions | None = None,
+                 guess: InitialGuess | None = None):
         if not isinstance(env, PushEnv):
             raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
         if env.sim.mode != "quasi_static":
             raise ValueError("ReverseSimulator needs an env whose simulator is quasi_static")
         self.env, self.sim = env, env.sim
         self.options = options or SQPOptions()
+        hinged = bool(env.sim.scene.joint_bodies.numel())
         if objective_weight is None:
-            objective_weight = 0.0 if env.sim.scene.joint_bodies.numel() else 1e-3
+            objective_weight = 0.0 if hinged else 1e-3
         self.objective_weight = float(objective_weight)
         self.substeps = env.dynamics.substeps
-        if not isinstance(settle, int) or settle < 0:
-            raise ValueError(f"settle must be an integer >= 0, got {settle!r}")
-        self.backend, self.settle = backend, int(settle)
-        if not isinstance(chain_iterations, int) or chain_iterations < 0:
-            raise ValueError(f"chain_iterations must be an integer >= 0, got {chain_iterations!r}")
-        if any(not 0 <= f <= 1 for f in chain_slides) or not (chain_slides or chain_back_push):
-            raise ValueError(f"chain_slides must be a tuple of fractions in [0, 1], non-empty unless chain_back_push, "
-                             f"got {chain_slides!r}")
-        self.chain_iterations, self.chain_slides = chain_iterations, tuple(float(f) for f in chain_slides)
-        self.chain_back_push = bool(chain_back_push)
-        if not chain_polish_miss > 0:
-            raise ValueError(f"chain_polish_miss must be > 0 (math.inf: polish every shot), got {chain_polish_miss!r}")
-        self.chain_polish_miss = float(chain_polish_miss)
-        self.chain_give_up = self._give_up_rule("chain_give_up", chain_give_up)
-        self.chain_quick_give_up = self._give_up_rule("chain_quick_give_up", chain_quick_give_up)
-        self.coordinates = HingeCoordinates(env.sim.scene) if env.sim.scene.joint_bodies.numel() else None
-
-    @staticmethod
-    def _give_up_rule(name: str, rule: tuple) -> tuple[tuple[int, float], ...]:
-        if any(not isinstance(pair, (tuple, list)) or len(pair) != 2 or not (
-                isinstance(pair[0], int) and pair[0] > 0 and isinstance(pair[1], (int, float)) and pair[1] > 0)
-               for pair in rule):
-            raise ValueError(f"{name} must hold (iteration > 0, miss > 0) pairs, got {rule!r}")
-        return tuple((int(k), float(m)) for k, m in rule)
+        self.backend = backend
+        chain = chain or ChainShotOptions()
+        if guess is None:
+            guess = ChainShot(env.sim, chain) if hinged and chain.iterations else StraightPush(env.sim, settle)
+        self.guess = guess
 
     def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False,
                 priority: Priority | None = None) -> TensorDict:
@@ -148,8 +106,8 @@ class ReverseSimulator:
 
         ``priority`` (hinged scenes; ignored elsewhere): ``priority(start, rows)`` says which chain
         shots, starting at states ``start (b, N, 6)`` for candidates ``rows`` (indices into the
-        flattened batch), get the full shot (``chain_give_up``); the others stop by
-        ``chain_quick_give_up``. :func:`rtg.search.beam_search` gives the full shot to the
+        flattened batch), get the full shot (``ChainShotOptions.give_up``); the others stop by
+        ``ChainShotOptions.quick_give_up``. :func:`rtg.search.beam_search` gives the full shot to the
         candidates whose shot starts closer to its target than their node: those are the
         predecessors that move a beam on, and they are also the shots that land late.
         """
@@ -259,7 +217,7 @@ class ReverseSimulator:
         and the predecessor is the one whose replay lands closer (a valid push at an admissible
         state first). Returns the outputs of :meth:`reverse`, ``gap`` included.
         """
-        v0, plausible, polish = self._initial_guess(problem, flat, body, priority)
+        v0, plausible, polish = self.guess(problem, flat, body, priority)
         gradient = self.objective_gradient(problem)
         staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, gradient,
                                problem.pinned, problem.rows)
@@ -344,213 +302,6 @@ class ReverseSimulator:
         frac = (torch.arange(1, h + 1, dtype=v.dtype) / h).repeat(B)[:, None]
         return problem._control(p[:, :-1].reshape(B * h, N, 3), q[:, :-1].reshape(B * h, 2), frac,
                                 problem.displacement.repeat_interleave(h, 0)).reshape(B, h, 3)
-
-    def _initial_guess(self, problem: PushTrajectory, end: torch.Tensor, body: torch.Tensor | None,
-                       priority: Priority | None = None):
-        """A collision-free straight push ending at ``end``, whether one was found, and which
-        candidates the SQP should start from it (all found ones, except hinged scenes' shots that
-        missed by more than ``chain_polish_miss``).
-
-        The pushed body (and every body its swept path runs into, transitively) slides back along
-        the push by the pusher travel, keeping a gap of d̂/2 to the pusher so that the contact
-        is active in the first linearisation; the other bodies stay put. A candidate whose guess
-        overlaps anyway — the pushed object would have had to come from inside a neighbour — is
-        reported infeasible without iterating.
-        """
-        B, h, n = end.shape[0], problem.h, problem.bodies
-        d = problem.direction
-        travel = problem.displacement.norm(dim=-1)
-        d_hat = self.sim.params.contact_distance
-        frac = torch.arange(h + 1, dtype=end.dtype) / h  # (h+1,)
-        back = travel[:, None] * (1 - frac[None]) - d_hat / 2 * (frac[None] == 0)  # pusher gap d̂ then d̂/2
-        pushed = torch.zeros(B, n, dtype=torch.bool)
-        if body is not None:
-            pushed[torch.arange(B), body] = True
-        else:  # continuous: the bodies the pusher touches where its path ends
-            probe = end.clone()
-            probe[:, 0, :2] = problem.start + problem.displacement + 2 * d_hat * d
-            probe[:, 0, 2:] = 0.0
-            i, j = self.sim.scene.collision_pairs.unbind(-1)
-            touching = overlapping_pairs(self.sim, probe) & (i == 0)
-            pushed[:, j[(i == 0)]] = touching[:, i == 0]
-        for _ in range(n):
-            pushed = self._with_chains(pushed)
-            poses = end[:, None, :, :3].expand(B, h + 1, n, 3).clone()
-            shift = -(back[:, :, None, None] * d[:, None, None, :]) * pushed[:, None, :, None]
-            poses[..., :2] += shift
-            hits = self._hit_bodies(poses, pushed)
-            if not (hits & ~pushed).any():
-                break
-            pushed |= hits
-        q = problem.action_start(poses[:, 0], torch.arange(B))
-        path = q[:, None] + frac[None, :, None] * problem.displacement[:, None]
-        poses[:, :, 0, :2], poses[:, :, 0, 2] = path, 0.0
-        v = problem.pack(poses, q)
-        plausible = problem.valid(v, torch.arange(B))
-        if self.coordinates is not None and self.chain_iterations:
-            shot, landed, miss = self._shot_chains(problem, end, pushed, priority)
-            v[landed] = shot[landed]
-            return v, plausible | landed, landed & (miss <= self.chain_polish_miss)
-        if self.settle:
-            settled, better = self._settled(problem, end, poses, pushed)
-            v[better] = settled[better]
-            plausible |= better
-        return v, plausible, plausible
-
-    def _shot_chains(self, problem: PushTrajectory, end: torch.Tensor, pushed: torch.Tensor,
-                     priority: Priority | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The guess for scenes with hinges: the push shot from a closed chain (:mod:`rtg.reverse.shooting`).
-
-        The pushed bodies (with their chains) start slid back along the push by each fraction of
-        ``chain_slides`` of the pusher travel, and (``chain_back_push``) where the push reversed
-        leaves them; the shot with the smallest miss is kept: its
-        simulated trajectory, with the last stage set to the given end (the difference is the miss).
-        Returns the stage variables, whether a collision-free shot was found, and its miss.
-        """
-        B, h, n = end.shape[0], problem.h, problem.bodies
-        pushed = self._with_chains(pushed)
-        travel = problem.displacement.norm(dim=-1)[:, None, None]
-        starts = []
-        for fraction in self.chain_slides:
-            slid = end[:, :, :3].clone()
-            slid[..., :2] -= fraction * travel * problem.direction[:, None] * pushed[..., None]
-            starts.append(slid)
-        if self.chain_back_push and problem.body is not None:
-            resting = end.clone()
-            resting[..., 3:] = 0.0
-            start = pusher_start(self.sim, resting, problem.body, -problem.direction)
-            starts.append(drive_pusher(self.sim, resting, start, -problem.displacement, h).state[..., :3])
-        if not starts:
-            raise ValueError("chain_slides=() leaves no start for pushes given by their pusher start (continuous "
-                             "actions in reverse()): the back-push start needs the pushed body")
-        K, poses = len(starts), torch.cat(starts)
-        candidate = torch.arange(B).repeat(K)
-        template = end[:, :, :3].repeat(K, 1, 1)
-
-        def forward(z: torch.Tensor, rows: torch.Tensor):
-            p0 = self.coordinates.poses(z, template[rows])
-            b = candidate[rows]
-            state = torch.cat([p0, torch.zeros_like(p0)], -1)
-            q = problem.action_start(p0, b)
-            placed = state.clone()
-            placed[:, 0, :2] = q
-            clear = ~overlapping_pairs(self.sim, placed).any(-1)
-            traj = p0[:, None].expand(-1, h + 1, -1, -1).clone()
-            if clear.any():
-                traj[clear] = drive_pusher(self.sim, state[clear], q[clear], problem.displacement[b[clear]], h).trajectory
-            return traj, q, clear
-
-        def jacobian(z: torch.Tensor, traj: torch.Tensor, start: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-            d_end = problem.push_sensitivity(problem.pack(traj, start), candidate[rows])[:, 3:]  # (b, 3(N-1), 3(N-1))
-            return (d_end @ self.coordinates.object_jacobian(z, template[rows])).unflatten(1, (n - 1, 3))
-
-        give_up = self.chain_give_up
-        if priority is not None:
-            full = priority(torch.cat([poses, torch.zeros_like(poses)], -1), candidate)
-            give_up = self._either_rule(full, self.chain_give_up, self.chain_quick_give_up)
-        shot = shoot(forward, self.coordinates.reduce(poses), end[:, :, :3].repeat(K, 1, 1), self.chain_iterations,
-                     jacobian=jacobian, give_up=give_up)
-        best = shot.miss.reshape(K, B).argmin(0) * B + torch.arange(B)
-        traj, start = shot.trajectory[best], shot.start[best]
-        miss = end[:, 1:, :3] - traj[:, -1, 1:]
-        miss[..., 2] = wrap_angle(miss[..., 2])
-        traj[:, :, 1:] += (torch.arange(h + 1, dtype=end.dtype) / h)[None, :, None, None] * miss[:, None]
-        v = problem.pack(traj, start)
-        return v, torch.isfinite(shot.miss[best]) & problem.valid(v, torch.arange(B)), shot.miss[best]
-
-    @staticmethod
-    def _either_rule(first: torch.Tensor, rule: tuple, other: tuple) -> tuple[tuple[int, torch.Tensor], ...]:
-        """One give-up rule with per-row thresholds: ``rule``'s where ``first``, ``other``'s elsewhere
-        (an iteration that a rule does not name has no threshold in it)."""
-        def threshold(pairs: tuple, iteration: int) -> torch.Tensor:
-            return torch.tensor(dict(pairs).get(iteration, torch.inf), dtype=torch.float64)
-
-        iterations = sorted({k for k, _ in rule} | {k for k, _ in other})
-        return tuple((k, torch.where(first, threshold(rule, k), threshold(other, k))) for k in iterations)
-
-    def _settled(self, problem: PushTrajectory, end: torch.Tensor, poses: torch.Tensor, pushed: torch.Tensor
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The straight-push guess made dynamically consistent, by shooting: the push is simulated
-        forward with only the pushed bodies present (the others parked far away), and each pushed
-        body's simulated path, with the pusher's, is translated and turned so that it ends at its
-        given pose. Every sub-step then satisfies the forward conditions up to the turn and the
-        bodies left out. Further rounds (``settle``) shoot again from a corrected start: translated
-        by the position miss (exact for a push in free space) and turned by a secant step on the
-        angle miss (the push turns the body, so the start angle is a root of a 1-D equation).
-
-        Returns the stage variables of the round with the smallest miss, and whether some round gave
-        a collision-free guess.
-        """
-        B, n = end.shape[0], problem.bodies
-        pushed = self._with_chains(pushed)
-        far = torch.tensor(PARKED, dtype=end.dtype) + 10.0 * torch.arange(1, n + 1, dtype=end.dtype)[:, None]
-        lead = torch.where(pushed.any(-1), pushed.float().argmax(-1), torch.zeros(B, dtype=torch.long))
-        start = poses[:, 0].clone()
-        best_v = end.new_zeros(B, problem.h + 1, problem.nv)
-        best_miss = torch.full((B,), torch.inf, dtype=end.dtype)
-        last_angle, last_miss = start[..., 2].clone(), torch.full_like(start[..., 2], torch.nan)
-        rows = torch.arange(B)
-        for _ in range(self.settle):
-            q = problem.action_start(start[rows], rows)
-            alone = torch.zeros_like(end[rows])
-            alone[:, :, :3] = start[rows]
-            alone[:, :, :2] = torch.where(pushed[rows, :, None], alone[:, :, :2], far)
-            alone[:, 0, :2], alone[:, 0, 2] = q, 0.0
-            clear = ~overlapping_pairs(self.sim, alone).any(-1)
-            rows, q, alone = rows[clear], q[clear], alone[clear]
-            if rows.numel() == 0:
-                break
-            traj = drive_pusher(self.sim, alone, q, problem.displacement[rows], problem.h).trajectory
-            offset = end[rows, :, :3] - traj[:, -1]  # traj: (b, h+1, n, 3)
-            offset[..., 2] = wrap_angle(offset[..., 2])
-            mine = pushed[rows]
-            lead_shift = offset[torch.arange(rows.numel()), lead[rows], :2]  # the pusher follows the first pushed body
-            settled = torch.where(mine[:, None, :, None], traj + offset[:, None], end[rows, None, :, :3].expand_as(traj))
-            settled[:, :, 0] = traj[:, :, 0]
-            settled[:, :, 0, :2] += lead_shift[:, None]
-            v = problem.pack(settled, q + lead_shift)
-            miss = (offset.abs() * mine[..., None]).amax((-1, -2))
-            better = problem.valid(v, rows) & (miss < best_miss[rows])
-            best_v[rows[better]], best_miss[rows[better]] = v[better], miss[better]
-            going = miss > 1e-10  # a shot that lands is done
-            # the next start: translated by the position miss, turned by a secant step on the angle miss
-            angle, g = start[rows, :, 2], -offset[..., 2]
-            slope = (g - last_miss[rows]) / (angle - last_angle[rows])
-            step = torch.where(torch.isfinite(slope) & (slope.abs() > 1e-3), -g / slope, -g)
-            step = step.clamp(-0.5, 0.5)  # at most ~30° a round: the secant is only trusted locally
-            last_angle[rows], last_miss[rows] = angle, g
-            new = start[rows].clone()
-            new[..., :2] += offset[..., :2]
-            new[..., 2] += step
-            start[rows] = torch.where(mine[..., None], new, start[rows])
-            rows = rows[going]
-        return best_v, torch.isfinite(best_miss)
-
-    def _with_chains(self, pushed: torch.Tensor) -> torch.Tensor:
-        """``pushed (B, N)`` grown by every body hinged to a pushed one, transitively: a chain moves
-        as a whole (moving one link alone would open its hinges by the push stride)."""
-        joints = self.sim.scene.joint_bodies
-        pushed = pushed.clone()
-        for _ in range(joints.shape[0]):
-            linked = pushed[:, joints[:, 0]] | pushed[:, joints[:, 1]]
-            pushed[:, joints[:, 0]] |= linked
-            pushed[:, joints[:, 1]] |= linked
-        return pushed
-
-    def _hit_bodies(self, poses: torch.Tensor, pushed: torch.Tensor) -> torch.Tensor:
-        """``(B, N)`` bodies overlapping a pushed body at some stage (and ahead of it)."""
-        B, S, n, _ = poses.shape
-        state = torch.cat([poses, torch.zeros_like(poses)], -1).flatten(0, 1)
-        hit_pairs = overlapping_pairs(self.sim, state).reshape(B, S, -1).any(1)  # (B, P)
-        i, j = self.sim.scene.collision_pairs.unbind(-1)
-        hits = torch.zeros(B, n, dtype=torch.bool)
-        objects = (i > 0) & (j > 0)
-        ii, jj = i[objects], j[objects]
-        hp = hit_pairs[:, objects]
-        for col, (a, b) in enumerate(zip(ii.tolist(), jj.tolist())):
-            hits[:, b] |= hp[:, col] & pushed[:, a]
-            hits[:, a] |= hp[:, col] & pushed[:, b]
-        return hits
 
 
 def _broadcasts(name: str, shape: torch.Size, target: tuple) -> None:

@@ -31,7 +31,7 @@ import torch
 from tensordict import TensorDict
 
 from rtg.envs.push_env import PushEnv
-from rtg.reverse import ReverseSimulator
+from rtg.reverse import ChainShotOptions, ReverseSimulator
 
 __all__ = ["GAP_TOLERANCE", "SearchStats", "beam_search", "genuine", "rank", "sample_pushes", "transitions"]
 
@@ -192,7 +192,7 @@ def beam_search(
         patience: a pair stops after this many stale depths in a row (>= 1; 1 is Algorithm 1).
         gap_tolerance: a candidate is a node (expanded further) only if it converged and its
             replay lands within this mean object-centre distance of its successor.
-        reverse: the reverse simulator (default ``ReverseSimulator(env, chain_slides=())``: in
+        reverse: the reverse simulator (default ``ReverseSimulator(env, chain=ChainShotOptions(slides=()))``: in
             hinged scenes the chain shot starts only from the back push, not also from two
             slid-back chains. Measured on 16 held-out ArtManip goal states with targets
             (``bench/chain_shot.py``, one thread): 41 of the 46 rank-improving genuine
@@ -212,7 +212,7 @@ def beam_search(
         focus_shots: in hinged scenes, the reverse simulator's full chain shot goes only to the
             candidates whose shot starts closer to the pair's target than their node (the
             ``priority`` of :meth:`~rtg.reverse.ReverseSimulator.reverse`); the others stop early
-            (``chain_quick_give_up``). Measured on the goal states of 8 ArtManip pairs: 39 of the
+            (``ChainShotOptions.quick_give_up``). Measured on the goal states of 8 ArtManip pairs: 39 of the
             41 genuine predecessors that improve on their node's rank start so, against 41 % of all
             candidates, and they are the shots that land late (a median 12 LM iterations, 6 for the
             other genuine ones). On 16 held-out goal states with targets (``bench/chain_shot.py``):
@@ -251,7 +251,7 @@ def beam_search(
                          f"{tuple(goal_states.shape)} and {tuple(target_states.shape)}")
     if not env.task.reward(goal_states).all():
         raise ValueError("goal_states must all have reward 1 (env.task.reward)")
-    reverse = reverse or ReverseSimulator(env, chain_slides=())
+    reverse = reverse or ReverseSimulator(env, chain=ChainShotOptions(slides=()))
     stats = SearchStats()
     t_start = time.perf_counter()
     pairs = goal_states.shape[0]

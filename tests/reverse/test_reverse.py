@@ -69,7 +69,7 @@ def test_compiled_constraints_equal_the_torch_reference():
     body, angle = decode_discrete(actions, 6)
     d = 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
     torch_p, compiled_p = (PushTrajectory(env.sim, states, d, 10, body=body, backend=b) for b in ("torch", "compiled"))
-    v, _, _ = ReverseSimulator(env)._initial_guess(torch_p, states, body)
+    v, _, _ = ReverseSimulator(env).guess(torch_p, states, body)
     v = v + 1e-3 * torch.randn(v.shape, generator=torch.Generator().manual_seed(0), dtype=f64) * ~torch_p.pinned
     idx = torch.arange(48)
     ok = torch_p.valid(v, idx)
@@ -220,7 +220,7 @@ def test_a_saddle_of_the_step_potential_is_not_a_converged_predecessor():
     body, angle = decode_discrete(actions[saddle], 6)
     problem = PushTrajectory(env.sim, states[saddle], 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1),
                              rs.substeps, body=body)
-    v0, _, _ = rs._initial_guess(problem, states[saddle], body)
+    v0, _, _ = rs.guess(problem, states[saddle], body)
     staged = StagedProblem(problem.jacobians, problem.constraints, problem.valid, rs.objective_gradient(problem),
                            problem.pinned, problem.rows)
     v = solve_sqp(staged, v0, rs.options).v
@@ -238,7 +238,7 @@ def test_a_failed_sqp_returns_whichever_of_its_iterate_and_its_guess_replays_clo
     body, angle = decode_discrete(actions, 6)
     problem = PushTrajectory(env.sim, states, 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1),
                              rs.substeps, body=body)
-    v0, plausible, _ = rs._initial_guess(problem, states, body)
+    v0, plausible, _ = rs.guess(problem, states, body)
     guess_gap, valid, prev = _replay_gap(env, problem, v0, states, body, angle)
     failed = plausible & valid & ~out["converged"]
     assert failed.sum() >= 10
@@ -323,7 +323,7 @@ def test_the_shooting_guess_of_a_push_in_free_space_is_the_forward_push():
         body, angle = decode_discrete(torch.tensor([2]), 6)
         disp = 2.0 * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
         problem = PushTrajectory(env.sim, s1, disp, rs.substeps, body=body)
-        v, plausible, _ = rs._initial_guess(problem, s1, body)
+        v, plausible, _ = rs.guess(problem, s1, body)
         assert bool(plausible[0])
         misses[rounds] = float(problem.constraints(v, torch.arange(1)).abs().max())
     assert misses[8] <= 1e-5 < 1.0 < misses[1]  # 1e-5: the forward push's own Newton tolerance

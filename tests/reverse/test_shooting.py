@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import rtg
-from rtg.reverse import STATUS, ReverseSimulator
+from rtg.reverse import STATUS, ChainShot, ChainShotOptions, ReverseSimulator
 from rtg.reverse.shooting import HingeCoordinates, shoot
 from rtg.sim import drive_pusher, pusher_start
 from rtg.sim.geometry import rectangle
@@ -132,7 +132,7 @@ def test_priority_gives_the_full_shot_to_the_candidates_it_names_and_the_quick_r
     env, _, s1, _, _, _ = chain_pushes(count=6)
     action = torch.randint(env.num_actions, (6,), generator=torch.Generator().manual_seed(4))
     quick = ((1, 1e-9),)  # the quick rule stops every shot that has not landed after one iteration
-    rs = ReverseSimulator(env, chain_slides=(), chain_quick_give_up=quick)  # one shot per candidate, as the search
+    rs = ReverseSimulator(env, chain=ChainShotOptions(slides=(), quick_give_up=quick))  # one shot per candidate, as the search
     seen = []
 
     def chosen(start, rows):
@@ -145,7 +145,7 @@ def test_priority_gives_the_full_shot_to_the_candidates_it_names_and_the_quick_r
     everyone = rs.reverse(s1, action, priority=lambda start, rows: torch.ones(len(rows), dtype=torch.bool))
     assert torch.equal(everyone["prev_state"], full["prev_state"])
     nobody = rs.reverse(s1, action, priority=lambda start, rows: torch.zeros(len(rows), dtype=torch.bool))
-    quick_only = ReverseSimulator(env, chain_slides=(), chain_give_up=quick).reverse(s1, action)
+    quick_only = ReverseSimulator(env, chain=ChainShotOptions(slides=(), give_up=quick)).reverse(s1, action)
     assert torch.equal(nobody["prev_state"], quick_only["prev_state"])
     assert not torch.equal(full["prev_state"], quick_only["prev_state"])  # the rules differ on these pushes
     # the quick rows of the mixed run stop after the first iteration, which all rows share in both runs
@@ -153,7 +153,7 @@ def test_priority_gives_the_full_shot_to_the_candidates_it_names_and_the_quick_r
     odd = missed & (torch.arange(6) % 2 == 1)
     assert odd.any() and torch.equal(mixed["prev_state"][odd], quick_only["prev_state"][odd])
     assert torch.equal(mixed["status"][odd], quick_only["status"][odd])
-    rule = ReverseSimulator._either_rule(torch.arange(6) % 2 == 0, ((5, 0.2), (10, 0.1)), quick)
+    rule = ChainShot._either_rule(torch.arange(6) % 2 == 0, ((5, 0.2), (10, 0.1)), quick)
     thresholds = {k: v.tolist() for k, v in rule}
     assert thresholds == {1: [torch.inf, 1e-9] * 3, 5: [0.2, torch.inf] * 3, 10: [0.1, torch.inf] * 3}
 
@@ -167,13 +167,14 @@ def test_the_coordinates_jacobian_matches_autograd():
     assert torch.allclose(coords.object_jacobian(z, template), exact, atol=1e-8)
 
 
-@pytest.mark.parametrize("kwargs, name", [({"chain_give_up": ((0, 1.0),)}, "chain_give_up"),
-                                          ({"chain_give_up": (5,)}, "chain_give_up"),
-                                          ({"chain_give_up": ((5, -1.0),)}, "chain_give_up"),
-                                          ({"chain_quick_give_up": ((1, 0.0),)}, "chain_quick_give_up"),
-                                          ({"chain_slides": (), "chain_back_push": False}, "chain_slides"),
-                                          ({"chain_slides": (1.5,)}, "chain_slides"),
-                                          ({"chain_polish_miss": 0.0}, "chain_polish_miss")])
-def test_the_reverse_simulator_names_a_bad_chain_setting(kwargs, name):
+@pytest.mark.parametrize("kwargs, name", [({"give_up": ((0, 1.0),)}, "give_up"),
+                                          ({"give_up": (5,)}, "give_up"),
+                                          ({"give_up": ((5, -1.0),)}, "give_up"),
+                                          ({"quick_give_up": ((1, 0.0),)}, "quick_give_up"),
+                                          ({"slides": (), "back_push": False}, "slides"),
+                                          ({"slides": (1.5,)}, "slides"),
+                                          ({"polish_miss": 0.0}, "polish_miss"),
+                                          ({"iterations": -1}, "iterations")])
+def test_the_chain_shot_options_name_a_bad_setting(kwargs, name):
     with pytest.raises(ValueError, match=name):
-        ReverseSimulator(rtg.make_env("artmanip", seed=0), **kwargs)
+        ChainShotOptions(**kwargs)
