@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 import rtg
-from rtg.algos import home_directions, push_home, scripted_transitions
+from rtg.algos import evaluate, home_directions, push_home, scripted_transitions
 
 
 def test_home_directions_are_exact_on_hand_placed_objects():
@@ -26,13 +26,9 @@ def test_home_directions_are_exact_on_hand_placed_objects():
 @pytest.mark.parametrize("task", ["gathering", "sorting"])
 def test_push_home_solves_the_disc_tasks(task):
     env = rtg.make_env(task, num_envs=16, seed=3)
-    td, solved = env.reset(), torch.zeros(16, dtype=torch.bool)
-    for _ in range(env.horizon):
-        td["action"] = push_home(env.task, td["state"])
-        nxt = env.step(td)["next"]
-        solved |= nxt["terminated"][:, 0]
-        td = nxt
-    assert solved.float().mean() >= 0.75  # (bench/scripted_policy.py measures the rate on 500 episodes)
+    policy = lambda td: td.set("action", push_home(env.task, td["state"]))  # noqa: E731
+    scores = evaluate(env, policy, env.reset()["state"])  # (solved episodes are not pushed on)
+    assert scores["success_rate"] >= 0.75  # (bench/scripted_policy.py measures the rate on 500 episodes)
 
 
 def test_scripted_transitions_are_true_transitions_and_reach_the_goal():
