@@ -103,7 +103,7 @@ def slsqp_peer(task: str = "gathering", goal_seed: int = 0) -> dict:
     body, angle = decode_discrete(act, env.sim.num_bodies - 1)
     disp = env.push_stride * torch.stack([torch.cos(angle), torch.sin(angle)], -1)
     problem = PushTrajectory(env.sim, state, disp, rs.substeps, body=body)
-    v0, _, _ = rs._initial_guess(problem, state, body)
+    v0, _, _ = rs.guess(problem, state, body)
     free = ~problem.pinned.flatten()
     rows = problem.rows.flatten()
     idx = torch.arange(1)
