@@ -29,6 +29,7 @@ import statistics
 import sys
 import tempfile
 import time
+import typing
 from pathlib import Path
 
 import torch
@@ -39,8 +40,8 @@ from rtg.machine import machine_info
 from rtg.search import generate_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
-LEARNERS = {"objects-log": {"network": "objects", "value_transform": "log", "hidden": "32"},  # the recommended learner
-            "mlp-none": {"network": "mlp", "value_transform": "none"}}  # the paper's Table 2
+LEARNERS = {"objects-log": {"preset": "best"},  # the recommended learner (recipes/train.py's PRESETS)
+            "mlp-none": {"preset": "paper"}}  # the paper's Table 2
 FORWARDS_PER_STEP = 5  # forward + backward (2 forwards' worth) on the batch, online and target forwards on next states
 
 
@@ -77,6 +78,7 @@ def learner_options(spec: str, config_type) -> dict:
         if key not in fields:
             raise ValueError(f"{key!r} in {spec!r} is not a recipe option; options: {sorted(fields)}")
         kind = fields[key] if isinstance(fields[key], type) else eval(fields[key])  # noqa: S307 (field annotations)
+        kind = next(k for k in typing.get_args(kind) if k is not type(None)) if typing.get_args(kind) else kind
         options[key] = value if kind is str else kind(value)
     return options
 
@@ -138,7 +140,8 @@ def main() -> None:
         gflop_step = FORWARDS_PER_STEP * sum(2 * r * i * o for r, i, o in shapes) / 1e9
         throughput = matmul_gflops(shapes)
         floor = full_steps * gflop_step / throughput
-        row = {"learner": name, **options, "timed_interactions": args.interactions, "timed_wall_s": wall,
+        row = {"learner": name, **options, "network": cfg.network, "value_transform": cfg.value_transform,
+               "hidden": cfg.hidden, "timed_interactions": args.interactions, "timed_wall_s": wall,
                "grad_steps_timed": steps, "ms_per_grad_step": 1e3 * seconds["grad"] / steps,
                "seconds_timed": seconds, "projected_s": projected, "projected_total_s": sum(projected.values()),
                "gflop_per_grad_step": gflop_step, "matmul_gflops": throughput, "grad_floor_s": floor,
