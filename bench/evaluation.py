@@ -15,16 +15,15 @@ Writes bench/results/evaluation.json next to this file.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
-from pathlib import Path
 
 import torch
 
 import rtg
 from rtg.algos import evaluate, push_home
-from rtg.machine import machine_info
+
+from task_results import write_task_rows  # bench/task_results.py, beside this file
 
 TASKS = ("gathering", "sorting")  # push_home is a policy for the disc goals
 
@@ -58,6 +57,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
     args = parser.parse_args()
+    if args.episodes < 1 or args.repeats < 1:
+        parser.error(f"--episodes and --repeats must be >= 1, got {args.episodes} and {args.repeats}")
     rows = []
     print(f"{'task':>10} {'success':>8} {'length':>7} {'pushes':>15} {'seconds':>13} {'speedup':>8}")
     for task in args.tasks:
@@ -66,11 +67,8 @@ def main() -> None:
         print(f"{task:>10} {r['success_rate']:>8.0%} {r['episode_length']:>7.1f} "
               f"{r['pushes_running_only']:>6} / {r['pushes_every_env']:>6} "
               f"{r['seconds_running_only']:>5.1f} / {r['seconds_every_env']:>5.1f} {r['speedup']:>7.2f}x", flush=True)
-    out = Path(__file__).parent / "results" / "evaluation.json"
-    out.parent.mkdir(exist_ok=True)
-    command = f"python bench/evaluation.py --episodes {args.episodes} --repeats {args.repeats} --tasks {' '.join(args.tasks)}"
-    out.write_text(json.dumps({"command": command, "machine": machine_info(), "results": rows}, indent=2))
-    print(f"wrote {out}")
+    command = f"python bench/evaluation.py --episodes {args.episodes} --repeats {args.repeats} --tasks <task>"
+    write_task_rows("evaluation", rows, command)
 
 
 if __name__ == "__main__":
