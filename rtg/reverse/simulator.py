@@ -23,7 +23,7 @@ from rtg.reverse.trajectory import PushTrajectory
 from rtg.sim import pusher_start
 from rtg.sim.placement import PARKED
 
-__all__ = ["STATUS", "ReverseSimulator"]
+__all__ = ["STATUS", "ReverseSimulator", "replay_gap"]
 
 # replay(prev (b, N, 6), rows (b,)) -> {"prev_state", "replayed_state", "push_valid", ...}: the forward
 # replay of candidates `rows` of a reverse call from predecessors `prev`
@@ -35,6 +35,19 @@ Replay = Callable[[torch.Tensor, torch.Tensor], dict]
 # SQP's basin, so the SQP was not run (the predecessor is the shot's start, a true push that lands
 # as close as its replay gap says)
 STATUS = (*SQP_STATUS, "saddle", "shot_missed")
+
+
+def replay_gap(replayed: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The replay gap: the mean distance between the object centres (body 0, the pusher, left out) of
+    ``replayed`` and ``target`` states ``(..., N + 1, 6)``, broadcast over the leading dimensions.
+
+    Example:
+        >>> import torch
+        >>> a = torch.zeros(1, 3, 6); b = a.clone(); b[0, 1, 0] = 0.3
+        >>> replay_gap(a, b)
+        tensor([0.1500])
+    """
+    return (replayed[..., 1:, :2] - target[..., 1:, :2]).norm(dim=-1).mean(-1)
 
 
 class ReverseSimulator:
@@ -240,7 +253,7 @@ class ReverseSimulator:
             violation[rows] = problem.constraints(v0[rows], rows).abs().amax((-1, -2))
             for key, value in alternative.items():
                 out[key][rows] = value[closer]
-        out["gap"] = self._gap(out["replayed_state"], flat)
+        out["gap"] = replay_gap(out["replayed_state"], flat)
         out.update({"converged": status == STATUS.index("converged"), "status": status,
                     "iterations": result.iterations, "constraint_violation": violation,
                     "controls": self._controls(problem, v)})
@@ -258,15 +271,10 @@ class ReverseSimulator:
         prev[:, 0, :3] = torch.tensor([*PARKED, 0.0], dtype=prev.dtype)
         return prev
 
-    @staticmethod
-    def _gap(replayed: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """``(b,)`` mean object-centre distance between replayed and requested states."""
-        return (replayed[:, 1:, :2] - target[:, 1:, :2]).norm(dim=-1).mean(-1)
-
     def _replay_score(self, replayed: dict, target: torch.Tensor) -> torch.Tensor:
         """The replay gap, ∞ where the push was invalid or its start is not an admissible state."""
         usable = replayed["push_valid"] & self.env.task.admissible(replayed["prev_state"])
-        return torch.where(usable, self._gap(replayed["replayed_state"], target), torch.inf)
+        return torch.where(usable, replay_gap(replayed["replayed_state"], target), torch.inf)
 
     @staticmethod
     def _result(out: dict, lead: torch.Size) -> TensorDict:

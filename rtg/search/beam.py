@@ -31,7 +31,7 @@ import torch
 from tensordict import TensorDict
 
 from rtg.envs.push_env import PushEnv
-from rtg.reverse import ChainShotOptions, ReverseSimulator
+from rtg.reverse import ChainShotOptions, ReverseSimulator, replay_gap
 
 __all__ = ["GAP_TOLERANCE", "SearchStats", "beam_search", "genuine", "rank", "sample_pushes", "transitions"]
 
@@ -139,12 +139,12 @@ def _distinct(states: torch.Tensor, order: torch.Tensor, count: int, tolerance: 
     """The first ``count`` rows of ``order`` whose states differ from every row taken before by more
     than ``tolerance`` (mean object-centre distance, the replay-gap metric): pushes applied in another
     order reach the same state, and a beam of copies would search no wider than one node."""
-    centres = states[order][:, 1:, :2]
+    ordered = states[order]
     taken: list[int] = []
     for i in range(order.shape[0]):
         if len(taken) == count:
             break
-        if not taken or (centres[taken] - centres[i]).norm(dim=-1).mean(-1).min() > tolerance:
+        if not taken or replay_gap(ordered[taken], ordered[i]).min() > tolerance:
             taken.append(i)
     return order[taken]
 
