@@ -35,12 +35,17 @@ def label(run_dir: str) -> str:
     return algo if method == "vanilla" else run_dir
 
 
+def read_log(log: Path) -> list[dict]:
+    """The evaluation rows of one run's ``metrics.jsonl``; none if it is not there."""
+    return [json.loads(line) for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
+
+
 def read_runs(root: Path) -> tuple[dict[str, dict[int, list[dict]]], dict[tuple[str, int], Path]]:
     """``{method label: {seed: rows}}`` for every run under ``root``, and each run's folder."""
     runs: dict[str, dict[int, list[dict]]] = {}
     folders: dict[tuple[str, int], Path] = {}
     for log in sorted(root.glob("*/seed*/metrics.jsonl")):
-        rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        rows = read_log(log)
         if rows:
             method, seed = label(log.parent.parent.name), int(log.parent.name.removeprefix("seed"))
             runs.setdefault(method, {})[seed] = rows

@@ -3,16 +3,20 @@
     python recipes/reproduce.py --experiment main --jobs 2          # Figures 3-5: RTG vs DQN / DDQN, every task
     python recipes/reproduce.py --experiment table1 --tasks gathering --seeds 0 1 2
     python recipes/reproduce.py --experiment main --dry-run         # what would run, what is finished
+    python recipes/reproduce.py --experiment figure6 figure8        # ArtManip studies: Box2D, Backplay
 
-An experiment (``EXPERIMENTS``) is a list of runs: task, algorithm, method, learner and seed, each
+An experiment (``EXPERIMENTS``) is a list of runs: task, algorithm, method, learner and seed (and for
+the studies the simulator, or the breadth and depth of the search that made its dataset), each
 trained by ``recipes/train.py`` at the task's budget (Table 2: 350k interactions, ArtManip 400k)
-into ``<--out>/<learner>/<task>/<method>-<algo>/seed<k>/``; ``--methods`` and ``--learners`` pick
-some of its rows. A run whose folder holds the same options (``run.json``), trained on the dataset
+into ``<--out>/<learner>/<task>/<method>-<algo>[-box2d][-b<B>-d<D>]/seed<k>/``; ``--tasks`` (by
+default every task, and ArtManip for the studies ``figure6``-``figure9``), ``--methods`` and
+``--learners`` pick some of its rows. A run whose folder holds the same options (``run.json``), trained on the dataset
 on disk now (where its checkpoint is there to tell), to its budget is finished and skipped; an
 unfinished one resumes from its checkpoint; a folder holding other options is reported and left
 alone. Before starting, it prints what the pending runs cost at the rates the runs on disk
-measured. The RTG datasets the runs need are generated first (``recipes/generate.py``, the task's
-command of ``DATASETS``). ``--jobs`` runs train side by side, one thread each (``--threads``); one
+measured. The RTG datasets the pending runs need are generated first (``recipes/generate.py``, the
+task's command of ``DATASETS``, with ``--action-mode continuous`` for TD3 and the study's breadth and
+depth for the beam ablation). ``--jobs`` runs train side by side, one thread each (``--threads``); one
 progress bar counts the interactions of all runs. A run that fails is reported with its log
 (``<--out>/logs/``) and the others go on. ``--backend ray`` makes each run a Ray task of
 ``--threads`` CPUs (and each generation round one of one CPU), on a local Ray or on the cluster at
@@ -20,7 +24,8 @@ progress bar counts the interactions of all runs. A run that fails is reported w
 redraws, from every run on disk (not only the ones this call selected), the figures, a panel per
 task (``<--out>/figures/<metric>.png``), each task's ``<--out>/<task>/summary.csv`` (a row per run)
 and ``<--out>/summary.md``: per experiment, final success as mean ± std over seeds, a row per
-method and learner, a column per task.
+method and learner, a column per task; a study also gets its own figure (``<--out>/figures/figure<k>.png``)
+and the beam ablation a table of what each dataset cost to generate.
 """
 
 from __future__ import annotations
@@ -34,14 +39,16 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
-from plot import METRICS, SUMMARY_COLUMNS, budget, draw, label, read_runs, summary_rows  # noqa: E402  (recipes)
+from plot import METRICS, SUMMARY_COLUMNS, budget, draw, label, read_log, read_runs, summary_rows  # noqa: E402
 from train import METHOD, PRESETS, Config, differing_options, run_name, validate  # noqa: E402
 
 from rtg.search import read_metadata  # noqa: E402
@@ -55,46 +62,91 @@ DATASETS = {  # the generation command of each task's RTG dataset (recipes/gener
     "sorting": ["--transitions", "67793"],
     "artmanip": ["--transitions", "89905", "--pairs", "2", "--patience", "2"],
 }
+CONTINUOUS = ["--action-mode", "continuous"]  # TD3's dataset: the same search, each node expanded into sampled pushes
+STUDY_TASKS = ("artmanip",)  # the paper's robustness studies (§5.3, Figures 6-9) are on ArtManip
+
+
 @dataclass(frozen=True)
 class Run:
     """One training run of ``recipes/train.py``."""
 
     learner: str  # a --preset of recipes/train.py (PRESETS): the folder its runs share
     task: str
-    algo: str  # "dqn" | "ddqn"
+    algo: str  # "dqn" | "ddqn" | "td3"
     method: str  # recipes/train.py --method
     seed: int
+    simulator: str = "native"  # recipes/train.py --simulator
+    search: tuple[int, int] | None = None  # (breadth, depth) of its own RTG dataset; None: the task's (DATASETS)
+
+    @property
+    def tag(self) -> str:
+        return f"b{self.search[0]}-d{self.search[1]}" if self.search else ""
 
     @property
     def name(self) -> str:
-        return run_name(self.method, self.algo)
+        return run_name(self.method, self.algo, self.simulator, self.tag)
+
+    @property
+    def dataset(self) -> str:
+        return f"data/{self.task}" + "-continuous" * (self.algo == "td3") + f"-{self.tag}" * bool(self.tag)
+
+    @property
+    def generation(self) -> list[str]:
+        """The ``recipes/generate.py`` options of its dataset."""
+        search = ["--breadth", str(self.search[0]), "--depth", str(self.search[1])] if self.search else []
+        return DATASETS[self.task] + CONTINUOUS * (self.algo == "td3") + search
 
     def config(self, out: Path, interactions: int | None = None) -> Config:
         return Config(task=self.task, algo=self.algo, method=self.method, seed=self.seed, preset=self.learner,
-                      interactions=interactions or BUDGET[self.task], dataset=f"data/{self.task}",
-                      out=str(out / self.learner))
+                      interactions=interactions or BUDGET[self.task], dataset=self.dataset,
+                      simulator=self.simulator, tag=self.tag, out=str(out / self.learner))
 
     def folder(self, out: Path) -> Path:
         return out / self.learner / self.task / self.name / f"seed{self.seed}"
 
 
-def _runs(learner: str, algos_methods: list[tuple[str, str]], tasks, seeds) -> list[Run]:
-    return [Run(learner, task, algo, method, seed) for task in tasks for algo, method in algos_methods
+def _runs(learner: str, algos_methods: list[tuple[str, str]], tasks, seeds, **variant) -> list[Run]:
+    return [Run(learner, task, algo, method, seed, **variant) for task in tasks for algo, method in algos_methods
             for seed in seeds]
 
 
-EXPERIMENTS = {  # name: (what it is, the runs for given tasks and seeds)
-    "main": ("Figures 3-5: RTG-DDQN, RTG-DQN, DDQN and DQN with the project's best learner, and RTG-DDQN and "
-             "DDQN with the paper's Table 2 learner",
-             lambda tasks, seeds: _runs("best", [("ddqn", "rtg"), ("dqn", "rtg"), ("ddqn", "vanilla"),
-                                                 ("dqn", "vanilla")], tasks, seeds)
-             + _runs("paper", [("ddqn", "rtg"), ("ddqn", "vanilla")], tasks, seeds)),
-    "baselines": ("the baselines with the best learner: implicit HER, RCG, Backplay, random offline data, RTG with "
-                  "domain randomisation (App. D)",
-                  lambda tasks, seeds: _runs("best", [("ddqn", m) for m in ("iher", "rcg", "backplay", "random",
-                                                                            "rtg_dr")], tasks, seeds)),
-    "table1": ("Table 1: BC and CQL on the RTG data",
-               lambda tasks, seeds: _runs("best", [("ddqn", "bc"), ("ddqn", "cql")], tasks, seeds)),
+class Experiment(NamedTuple):
+    about: str
+    runs: Callable[[list[str], list[int]], list[Run]]  # the runs for the given tasks and seeds
+    tasks: tuple[str, ...] = TASKS  # the tasks it runs on when --tasks is not given
+
+
+BEAMS = [(b, d) for b in (1, 2, 4, 8) for d in (4, 8, 16)]  # Figure 9's (B, D); (8, 16) is the task's dataset
+EXPERIMENTS = {
+    "main": Experiment("Figures 3-5: RTG-DDQN, RTG-DQN, DDQN and DQN with the project's best learner, and RTG-DDQN "
+                       "and DDQN with the paper's Table 2 learner",
+                       lambda tasks, seeds: _runs("best", [("ddqn", "rtg"), ("dqn", "rtg"), ("ddqn", "vanilla"),
+                                                           ("dqn", "vanilla")], tasks, seeds)
+                       + _runs("paper", [("ddqn", "rtg"), ("ddqn", "vanilla")], tasks, seeds)),
+    "baselines": Experiment("the baselines with the best learner: implicit HER, RCG, Backplay, random offline data, "
+                            "RTG with domain randomisation (App. D)",
+                            lambda tasks, seeds: _runs("best", [("ddqn", m) for m in ("iher", "rcg", "backplay",
+                                                                                      "random", "rtg_dr")],
+                                                       tasks, seeds)),
+    "table1": Experiment("Table 1: BC and CQL on the RTG data",
+                         lambda tasks, seeds: _runs("best", [("ddqn", "bc"), ("ddqn", "cql")], tasks, seeds)),
+    "figure6": Experiment("Figure 6, sim-to-sim: RTG-DDQN and DDQN interacting with and evaluated in the Box2D twin "
+                          "(the RTG data from this simulator), beside RTG-DDQN in this simulator",
+                          lambda tasks, seeds: _runs("best", [("ddqn", "rtg"), ("ddqn", "vanilla")], tasks, seeds,
+                                                     simulator="box2d")
+                          + _runs("best", [("ddqn", "rtg")], tasks, seeds), STUDY_TASKS),
+    "figure7": Experiment("Figure 7, continuous pushes: RTG-TD3 and TD3 (x, y, dx, dy; the RTG data from sampled "
+                          "candidate pushes)",
+                          lambda tasks, seeds: _runs("best", [("td3", "rtg"), ("td3", "vanilla")], tasks, seeds),
+                          STUDY_TASKS),
+    "figure8": Experiment("Figure 8: Backplay (a curriculum along an RTG chain) against RTG-DDQN",
+                          lambda tasks, seeds: _runs("best", [("ddqn", "backplay"), ("ddqn", "rtg")], tasks, seeds),
+                          STUDY_TASKS),
+    "figure9": Experiment("Figure 9, beam ablation: RTG-DDQN on datasets of the same size searched with breadth B "
+                          "and depth D (folders rtg-ddqn-b<B>-d<D>), beside what each cost to generate",
+                          lambda tasks, seeds: [run for b, d in BEAMS for run in _runs(
+                              "best", [("ddqn", "rtg")], tasks, seeds, search=None if (b, d) == (8, 16) else (b, d))],
+                          STUDY_TASKS),
 }
 
 
@@ -111,7 +163,8 @@ def status(run: Run, out: Path, interactions: int | None = None) -> tuple[str, i
     reached = reached_budget(folder)
     if reached < cfg.interactions:
         return "unfinished", reached
-    if METHOD[cfg.method].reads_dataset and (folder / "checkpoint.pt").exists():  # (a committed run has none to check)
+    if METHOD[cfg.method].reads_dataset and (folder / "checkpoint.pt").exists() and (
+            Path(cfg.dataset) / "metadata.json").exists():  # (a committed run has no checkpoint to check)
         trained_on = torch.load(folder / "checkpoint.pt", mmap=True, weights_only=False)["dataset"]
         meta = read_metadata(Path(cfg.dataset), cfg.task)
         if trained_on != {k: meta[k] for k in ("config", "transitions", "rtg_version")}:
@@ -121,9 +174,8 @@ def status(run: Run, out: Path, interactions: int | None = None) -> tuple[str, i
 
 def last_row(folder: Path) -> dict:
     """The last evaluation row of the run in ``folder`` (its ``metrics.jsonl``); ``{}`` before the first."""
-    log = folder / "metrics.jsonl"
-    lines = [line for line in log.read_text().splitlines() if line.strip()] if log.exists() else []
-    return json.loads(lines[-1]) if lines else {}
+    rows = read_log(folder / "metrics.jsonl")
+    return rows[-1] if rows else {}
 
 
 def reached_budget(folder: Path) -> int:
@@ -140,21 +192,22 @@ def one_thread_each(threads: int) -> dict[str, str]:
 
 def ensure_datasets(runs: list[Run], out: Path, workers: int, on_ray: list[str]) -> list[str]:
     """Generate (or finish) every dataset the runs need (``on_ray``: the options that put its rounds on
-    the Ray instance of the runs); the tasks whose generation failed."""
+    the Ray instance of the runs); the datasets whose generation failed."""
     failed = []
-    for task in sorted({r.task for r in runs if METHOD[r.method].reads_dataset}):
-        path = Path(f"data/{task}")
-        if (path / "metadata.json").exists() and is_complete(read_metadata(path, task)):
+    needed = {r.dataset: r for r in runs if METHOD[r.method].reads_dataset}
+    for dataset, run in sorted(needed.items()):
+        path = Path(dataset)
+        if (path / "metadata.json").exists() and is_complete(read_metadata(path, run.task)):
             continue
-        log = out / "logs" / f"generate-{task}.log"
+        log = out / "logs" / f"generate-{path.name}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
-        tqdm.write(f"generating the {task} dataset into {path} (log: {log})")
-        cmd = [sys.executable, str(RECIPES / "generate.py"), "--task", task, "--out", str(path),
-               "--workers", str(workers), *on_ray, *DATASETS[task]]
+        tqdm.write(f"generating the dataset {path} (log: {log})")
+        cmd = [sys.executable, str(RECIPES / "generate.py"), "--task", run.task, "--out", str(path),
+               "--workers", str(workers), *on_ray, *run.generation]
         with log.open("a") as f:
             if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode:
-                failed.append(task)
-                tqdm.write(f"FAILED: generating {task}; see {log}")
+                failed.append(dataset)
+                tqdm.write(f"FAILED: generating {path}; see {log}")
     return failed
 
 
@@ -229,21 +282,64 @@ def write_results(out: Path, interactions: int | None) -> None:
         for metric in METRICS:
             draw(panels, metric, out / "figures" / f"{metric}.png")
     seeds = sorted({int(p.name[4:]) for p in out.glob("*/*/*/seed*") if p.name[4:].isdigit()})
+    main_runs = set(EXPERIMENTS["main"].runs(list(TASKS), seeds))
     sections = []
-    for name, (about, declare) in EXPERIMENTS.items():
-        runs = [r for r in declare(list(TASKS), seeds) if last_row(r.folder(out))]
-        if runs:
-            budgets = {t: interactions or BUDGET[t] for t in sorted({r.task for r in runs}, key=TASKS.index)}
-            sections.append(f"## {name}: {about}\n\nFinal success, mean ± std over the seeds at the budget "
-                            f"({', '.join(f'{t} {b:,}' for t, b in budgets.items())} interactions; seeds in "
-                            f"brackets).\n\n" + table(out, runs, budgets))
+    for name, experiment in EXPERIMENTS.items():
+        runs = [r for r in experiment.runs(list(experiment.tasks), seeds) if last_row(r.folder(out))]
+        if not runs or (name != "main" and set(runs) <= main_runs):  # (a study shown once a run of its own is there)
+            continue
+        budgets = {t: interactions or BUDGET[t] for t in sorted({r.task for r in runs}, key=TASKS.index)}
+        sections.append(f"## {name}: {experiment.about}\n\nFinal success, mean ± std over the seeds at the budget "
+                        f"({', '.join(f'{t} {b:,}' for t, b in budgets.items())} interactions; seeds in "
+                        f"brackets).\n\n" + table(out, runs, budgets))
+        if name.startswith("figure"):  # a study: its own figure, and per task its own summary
+            write_study(out, name, runs)
+            sections[-1] += f"\n![{name}](figures/{name}.png)\n"
+        if any(r.search for r in runs):
+            sections[-1] += "\n" + dataset_costs(runs)
     (out / "summary.md").write_text("\n".join(sections))
+
+
+def write_study(out: Path, name: str, runs: list[Run]) -> None:
+    """The success curves of a study's ``runs`` on disk (``<out>/figures/<name>.png``, a panel per task) and
+    per task a row per run (``<out>/<task>/<name>.csv``, the columns of ``summary.csv``)."""
+    panels: dict[str, dict[str, dict[int, list[dict]]]] = {}
+    tables: dict[str, list[list]] = {}
+    for run in runs:
+        rows = read_log(run.folder(out) / "metrics.jsonl")
+        if rows:
+            panels.setdefault(run.task, {}).setdefault(f"{label(run.name)} ({run.learner})", {})[run.seed] = rows
+            tables.setdefault(run.task, []).extend(
+                [run.learner, *row] for row in summary_rows({label(run.name): {run.seed: rows}},
+                                                            {(label(run.name), run.seed): run.folder(out)}))
+    draw(panels, "success_rate", out / "figures" / f"{name}.png")
+    for task, rows in tables.items():
+        with (out / task / f"{name}.csv").open("w", newline="") as f:
+            csv.writer(f).writerows([["learner", *SUMMARY_COLUMNS], *rows])
+
+
+def dataset_costs(runs: list[Run]) -> str:
+    """Markdown: what each dataset of ``runs`` cost to generate and what its search reached (its metadata)."""
+    lines = ["| dataset | B | D | transitions | generation wall | nodes expanded | genuine predecessors per node "
+             "| median closure |", "|---" * 8 + "|"]
+    for dataset in sorted({r.dataset for r in runs}):
+        if not (Path(dataset) / "metadata.json").exists():
+            lines.append(f"| {dataset} | | | not generated | | | | |")
+            continue
+        meta = read_metadata(Path(dataset))
+        config, genuine = meta["config"], meta["branching"].get("genuine")  # (none without an expanded node)
+        lines.append(f"| {dataset} | {config['breadth']} | {config['depth']} | {meta['transitions']:,} "
+                     f"| {meta['wall_s'] / 60:.1f} min | {meta['expansions']:,} "
+                     f"| {'–' if genuine is None else f'{genuine:.1f}'} "
+                     f"| {100 * meta['closed_fraction_quantiles']['q50']:.0f} % |")
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--experiment", nargs="+", choices=tuple(EXPERIMENTS), default=["main"])
-    parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS))
+    parser.add_argument("--tasks", nargs="+", choices=TASKS,
+                        help="default: each experiment's (every task; ArtManip for the studies, figure6-9)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--methods", nargs="+", metavar="NAME",
                         help="only the runs of these methods, named as their folders (e.g. rtg-ddqn vanilla-ddqn bc)")
@@ -263,7 +359,8 @@ def main() -> None:
     if args.address and args.backend != "ray":
         parser.error("--address needs --backend ray")
     interactions = args.interactions or None
-    runs = list(dict.fromkeys(r for name in args.experiment for r in EXPERIMENTS[name][1](args.tasks, args.seeds)))
+    runs = list(dict.fromkeys(r for name in args.experiment
+                              for r in EXPERIMENTS[name].runs(args.tasks or list(EXPERIMENTS[name].tasks), args.seeds)))
     names = {r.name for r in runs}
     if args.methods and not set(args.methods) <= names:
         parser.error(f"--methods: {sorted(set(args.methods) - names)} not in these experiments; "
@@ -288,9 +385,11 @@ def main() -> None:
         args.jobs = args.jobs or max(cpus // args.threads, 1)
         on_ray = ["--backend", "ray", "--address", address(), "--num-cpus", str(cpus)]
     args.jobs = args.jobs or 2
-    failed = {r: f"generating the {r.task} dataset failed" for r in runs
-              if METHOD[r.method].reads_dataset and r.task in ensure_datasets(runs, args.out, args.jobs, on_ray)}
-    pending = [r for r in runs if states[r][0] in ("todo", "unfinished") and r not in failed]
+    pending = [r for r in runs if states[r][0] in ("todo", "unfinished")]
+    unmade = ensure_datasets(pending, args.out, args.jobs, on_ray)
+    failed = {r: f"generating {r.dataset} failed" for r in pending if METHOD[r.method].reads_dataset
+              and r.dataset in unmade}
+    pending = [r for r in pending if r not in failed]
     failed |= {r: states[r][0] for r in runs if states[r][0].startswith("conflict")}
     total = sum(r.config(args.out, interactions).interactions for r in runs)
     done = {r: states[r][1] for r in runs}

@@ -16,9 +16,12 @@ random actions) in place of the RTG data, an ablation that asks what data reachi
 ``--algo td3`` trains on the continuous push (x, y, Δx, Δy) with ``rtg``, ``vanilla``, ``iher`` or
 ``random``; its RTG dataset (default ``data/<task>-continuous``) expands each node into sampled
 pushes (paper §5.3; ``recipes/generate.py --action-mode continuous``).
+``--simulator box2d`` interacts with, and evaluates in, the pybox2d twin of the task while the RTG data
+(offline side, reset pool) stays this simulator's: the paper's sim-to-sim experiment (§5.3, Fig. 6).
 Evaluation every ``--eval-interval`` interactions runs the greedy policy from a fixed seeded set
 of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<algo>/seed<k>/``
-(``<method>`` alone for ``bc`` and ``cql``):
+(``<method>`` alone for ``bc`` and ``cql``; ``-box2d`` appended for ``--simulator box2d``, and
+``-<tag>`` for ``--tag``, which keeps variants such as datasets of other search settings apart):
 ``run.json`` (the options, written first: a folder of another run is refused before anything in
 it is touched), ``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one row per evaluation),
 a checkpoint after every evaluation (the run resumes from it when started again with the same
@@ -51,6 +54,7 @@ from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY,
                        StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql,
                        make_dqn, make_td3, random_transitions, rcg_stages, scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
+from rtg.envs.dynamics import DYNAMICS_BACKENDS
 from rtg.files import atomic_write_text, exclusive_lock
 from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info
 from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
@@ -126,6 +130,7 @@ class Config:
     seed: int = 0
     interactions: int = 350_000  # Table 2 (400k for ArtManip)
     num_envs: int = 32  # (not in the paper) envs stepped at once; 4x fewer calls than 8 for the same interactions
+    simulator: str = "native"  # the env's physics: "native" (rtg.sim) | "box2d" (the twin; the RTG data stays native)
     gamma: float | None = None  # None: Table 2's value for the task
     lr: float = 5e-5
     batch_size: int = 512
@@ -161,6 +166,7 @@ class Config:
     precision: str = "auto"  # DQN / DDQN: "auto" | "float32" | "bfloat16" (hidden layers in bf16, output layer f32)
     bc_weight: float = 0.0  # TD3: > 0 adds TD3+BC's cloning term on the offline rows (2.5 in Fujimoto & Gu; not in the paper)
     out: str = "results"
+    tag: str = ""  # appended to the run's folder name (letters, digits, '.', '_', '-')
     stop_after: int = 0  # >0: stop at the first checkpoint past this many interactions (rerun to resume)
     wandb: bool = False
 
@@ -195,8 +201,9 @@ def parse(argv: list[str] | None = None) -> Config:
 def validate(cfg: Config) -> None:
     """Raise a ValueError naming the first option out of range (before any data is loaded or written)."""
     flag = lambda name: f"--{name.replace('_', '-')}"  # noqa: E731
-    choices = [("task", rtg.TASKS), ("algo", ALGOS), ("method", METHODS), ("loss", LOSS_FUNCTIONS),
-               ("value_transform", VALUE_TRANSFORMS), ("network", ARCHITECTURES), ("precision", PRECISION_CHOICES)]
+    choices = [("task", rtg.TASKS), ("algo", ALGOS), ("method", METHODS), ("simulator", DYNAMICS_BACKENDS),
+               ("loss", LOSS_FUNCTIONS), ("value_transform", VALUE_TRANSFORMS), ("network", ARCHITECTURES),
+               ("precision", PRECISION_CHOICES)]
     for name, allowed in choices:
         if getattr(cfg, name) not in allowed:
             raise ValueError(f"{flag(name)} must be one of {allowed}, got {getattr(cfg, name)!r}")
@@ -218,6 +225,9 @@ def validate(cfg: Config) -> None:
     if not (cfg.domain_randomization is None or cfg.domain_randomization >= 0.0):
         raise ValueError("--domain-randomization must be >= 0 (left out: App. D's value of the task), "
                          f"got {cfg.domain_randomization!r}")
+    if not all(c.isalnum() or c in "._-" for c in cfg.tag):
+        raise ValueError(f"--tag may hold only letters, digits, '.', '_' and '-' (it names the run's folder), "
+                         f"got {cfg.tag!r}")
     hidden = cfg.hidden.split(",")
     if not all(h.strip().isdigit() and int(h) > 0 for h in hidden):
         raise ValueError(f"--hidden must be comma-separated layer widths > 0, e.g. 512,512,128, got {cfg.hidden!r}")
@@ -244,22 +254,24 @@ def validate(cfg: Config) -> None:
 def differing_options(saved: dict, cfg: Config) -> list[str]:
     """The options in which a saved run's config differs from ``cfg`` (options added since take their
     defaults). What does not change what is learned may differ: where the run stops (``stop_after``),
-    where its folder is (``out``: a run moved elsewhere resumes), whether it reports to wandb, and the
-    preset (the learner options it fills in are compared themselves)."""
+    where its folder is (``out`` and ``tag``: a run moved elsewhere resumes), whether it reports to wandb,
+    and the preset (the learner options it fills in are compared themselves)."""
     saved = {k: None if k in LEGACY_DEFAULTS and v == LEGACY_DEFAULTS[k] else v for k, v in saved.items()}
     saved = dataclasses.asdict(Config()) | saved
     return [f"--{k.replace('_', '-')} {saved[k]!r} (now {v!r})" for k, v in dataclasses.asdict(cfg).items()
-            if k not in ("stop_after", "out", "wandb", "preset") and saved.get(k) != v]
+            if k not in ("stop_after", "out", "tag", "wandb", "preset") and saved.get(k) != v]
 
 
-def run_name(method: str, algo: str) -> str:
-    """The folder of a run: ``<method>-<algo>``, or the method alone for the offline ones (no algorithm choice)."""
-    return method if not METHOD[method].interacts else f"{method}-{algo}"
+def run_name(method: str, algo: str, simulator: str = "native", tag: str = "") -> str:
+    """The folder of a run: ``<method>-<algo>``, or the method alone for the offline ones (no algorithm choice),
+    then ``-box2d`` for a run in the Box2D twin and ``-<tag>`` for a tagged one."""
+    name = method if not METHOD[method].interacts else f"{method}-{algo}"
+    return "-".join([name] + [simulator] * (simulator != "native") + [tag] * bool(tag))
 
 
 def train(cfg: Config) -> Path:
     validate(cfg)
-    run = Path(cfg.out) / cfg.task / run_name(cfg.method, cfg.algo) / f"seed{cfg.seed}"
+    run = Path(cfg.out) / cfg.task / run_name(cfg.method, cfg.algo, cfg.simulator, cfg.tag) / f"seed{cfg.seed}"
     with exclusive_lock(run, "a training run"):
         _train(cfg, run, METHOD[cfg.method])
     return run
@@ -297,7 +309,7 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
     torch.manual_seed(cfg.seed)
     gamma = TABLE2_GAMMA[cfg.task] if cfg.gamma is None else cfg.gamma
     mode = "continuous" if cfg.algo == "td3" else "discrete"
-    shifts = {"terminate_outside": cfg.terminate_outside}
+    shifts = {"terminate_outside": cfg.terminate_outside, "backend": cfg.simulator}
     if cfg.method == "rtg_dr":
         shifts["domain_randomization"] = (DOMAIN_RANDOMIZATION[cfg.task] if cfg.domain_randomization is None
                                           else cfg.domain_randomization)

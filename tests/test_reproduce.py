@@ -56,3 +56,60 @@ def test_curves_average_the_seeds_that_reached_each_budget():
     x, mean, std, counted = curve({0: rows(0.2, 0.4, 0.8), 1: rows(0.4, 0.6)}, "success_rate")
     assert x.tolist() == [100, 200, 300] and counted.tolist() == [2, 2, 1]
     assert mean.round(6).tolist() == [0.3, 0.5, 0.8] and std.round(6).tolist() == [0.1, 0.1, 0.0]
+
+
+def _reproduce_module():
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import reproduce
+
+    return reproduce
+
+
+def test_the_studies_declare_their_simulator_dataset_and_folders():
+    reproduce = _reproduce_module()
+    box2d = reproduce.EXPERIMENTS["figure6"].runs(["artmanip"], [0])
+    assert sorted(r.name for r in box2d) == ["rtg-ddqn", "rtg-ddqn-box2d", "vanilla-ddqn-box2d"]
+    assert {r.config(Path("results")).simulator for r in box2d if r.name.endswith("box2d")} == {"box2d"}
+    td3 = reproduce.EXPERIMENTS["figure7"].runs(["artmanip"], [0])
+    assert {r.dataset for r in td3} == {"data/artmanip-continuous"} and all(
+        r.generation[-2:] == ["--action-mode", "continuous"] for r in td3)
+    beams = {r.search: r for r in reproduce.EXPERIMENTS["figure9"].runs(["artmanip"], [0])}
+    assert len(beams) == 12 and beams[None].dataset == "data/artmanip" and (8, 16) not in beams  # the task's own
+    run = beams[2, 4]
+    assert (run.name, run.dataset, run.config(Path("results")).tag) == ("rtg-ddqn-b2-d4", "data/artmanip-b2-d4", "b2-d4")
+    assert run.generation == reproduce.DATASETS["artmanip"] + ["--breadth", "2", "--depth", "4"]
+    assert run.folder(Path("results")) == Path("results/best/artmanip/rtg-ddqn-b2-d4/seed0")
+    assert reproduce.EXPERIMENTS["figure8"].tasks == ("artmanip",) and reproduce.EXPERIMENTS["main"].tasks == (
+        "gathering", "sorting", "artmanip")
+
+
+def test_a_study_gets_its_figure_and_summary_once_a_run_of_its_own_is_on_disk(tmp_path, monkeypatch):
+    reproduce = _reproduce_module()
+    out = tmp_path / "results"
+
+    def fake_run(name: str, seed: int, success: list[float]) -> None:
+        folder = out / "best" / "artmanip" / name / f"seed{seed}"
+        folder.mkdir(parents=True)
+        rows = [{"budget": 200_000 * (k + 1), "interactions": 200_000 * (k + 1), "grad_steps": 50_000 * (k + 1),
+                 "success_rate": v, "episode_length": 20.0, "return": v} for k, v in enumerate(success)]
+        (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    fake_run("rtg-ddqn", 0, [0.5, 0.9])
+    reproduce.write_results(out, None)
+    assert "figure6" not in (out / "summary.md").read_text()  # only the run it shares with main
+    fake_run("rtg-ddqn-box2d", 0, [0.3, 0.6])
+    fake_run("rtg-ddqn-box2d", 1, [0.2, 0.8])
+    reproduce.write_results(out, None)
+    summary = (out / "summary.md").read_text()
+    assert "| rtg-ddqn-box2d (best) | 70.0 ± 10.0 % (2) |" in summary and "figures/figure6.png" in summary
+    assert "figure7" not in summary and (out / "figures" / "figure6.png").exists()
+    rows = list(csv.DictReader((out / "artmanip" / "figure6.csv").open()))
+    assert sorted((r["method"], r["seed"]) for r in rows) == [("rtg-ddqn", "0"), ("rtg-ddqn-box2d", "0"),
+                                                              ("rtg-ddqn-box2d", "1")]
+
+    monkeypatch.chdir(tmp_path)  # the beam ablation's table reads each dataset's metadata
+    generate_dataset(Path("data/gathering-b1-d1"), "gathering", transitions=30, breadth=1, depth=1, pairs=1,
+                     progress=False)
+    table = reproduce.dataset_costs([reproduce.Run("best", "gathering", "ddqn", "rtg", 0, search=(1, 1)),
+                                     reproduce.Run("best", "gathering", "ddqn", "rtg", 0, search=(2, 4))])
+    assert "| data/gathering-b1-d1 | 1 | 1 | 48 |" in table and "| data/gathering-b2-d4 | | | not generated |" in table

@@ -144,6 +144,20 @@ def test_a_run_saved_when_minus_one_and_empty_meant_the_task_default_is_the_same
     assert recipe.differing_options(saved | {"gamma": 0.5}, cfg) == ["--gamma 0.5 (now None)"]
 
 
+def test_run_folders_name_the_simulator_and_tag_and_bad_values_are_named():
+    recipe = _recipe()
+    assert recipe.run_name("rtg", "ddqn") == "rtg-ddqn" and recipe.run_name("bc", "ddqn") == "bc"
+    assert recipe.run_name("vanilla", "ddqn", "box2d", "b2-d4") == "vanilla-ddqn-box2d-b2-d4"
+    with pytest.raises(ValueError, match="--simulator must be one of"):
+        recipe.validate(recipe.Config(simulator="mujoco"))
+    with pytest.raises(ValueError, match="--tag may hold only"):
+        recipe.validate(recipe.Config(tag="a/b"))
+    cfg = recipe.Config()
+    assert recipe.differing_options(recipe.dataclasses.asdict(cfg) | {"tag": "x"}, cfg) == []  # (it names the folder)
+    assert recipe.differing_options(recipe.dataclasses.asdict(cfg) | {"simulator": "box2d"}, cfg) == [
+        "--simulator 'box2d' (now 'native')"]
+
+
 def test_presets_fill_the_learner_options_left_open_and_a_saved_run_is_compared_by_them():
     recipe = _recipe()
     learner = lambda cfg: (cfg.value_transform, cfg.network, cfg.hidden)  # noqa: E731
@@ -187,6 +201,12 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
         assert rows[-1]["grad_steps"] == (400 - 200) // 4 + 2  # every 4 interactions after learning_starts
         assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)
         assert (run / "metrics.csv").read_text().count("\n") == 3
+    # sim-to-sim: the same RTG data, the agent interacting with and evaluated in the Box2D twin
+    twin = _run(recipe, tmp_path / "full", "rtg", 400, tmp_path / "data", simulator="box2d", tag="t1")
+    assert twin.parent.name == "rtg-ddqn-box2d-t1"
+    native = [json.loads(line) for line in (tmp_path / "full/gathering/rtg-ddqn/seed0/metrics.jsonl").read_text().splitlines()]
+    in_twin = [json.loads(line) for line in (twin / "metrics.jsonl").read_text().splitlines()]
+    assert [r["budget"] for r in in_twin] == [200, 400] and in_twin[-1]["loss"] != native[-1]["loss"]  # other pushes
     # log Q with the RTG chains' returns as lower bounds (replayed once, then cached beside the dataset)
     _run(recipe, tmp_path / "bound", "rtg", 400, tmp_path / "data", value_transform="log", return_bound=True)
     assert (tmp_path / "data" / "pushes_to_goal.pt").exists()
