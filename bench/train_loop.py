@@ -45,7 +45,8 @@ LEARNERS = {"objects-log": {"preset": "best"},  # the recommended learner (recip
 FORWARDS_PER_STEP = 5  # forward + backward (2 forwards' worth) on the batch, online and target forwards on next states
 
 
-def _recipe():
+def recipe_module():
+    """``recipes/train.py`` as a module."""
     spec = importlib.util.spec_from_file_location("train_recipe", ROOT / "recipes" / "train.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules["train_recipe"] = module
@@ -107,7 +108,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.interactions <= args.learning_starts or args.budget < args.interactions:
         parser.error("--interactions must exceed --learning-starts, and --budget be >= --interactions")
-    recipe = _recipe()
+    recipe = recipe_module()
     try:
         learners = {spec: learner_options(spec, recipe.Config) for spec in args.learners}
     except ValueError as error:
