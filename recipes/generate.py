@@ -14,9 +14,8 @@ searches two rounds at once, one single-threaded process each (what a 2-core mac
 ``--backend ray`` makes each round a Ray task instead: on a local Ray of ``--num-cpus`` CPUs, or on
 the cluster at ``--address`` (after ``ray start --head`` there); the dataset is the same.
 ArtManip's chain shots are focused on the candidates that start closer to the target
-(``--focus-shots``, the default), which leaves fewer genuine predecessors per node; with
-``--workers 2 --pairs 2 --patience 2`` the paper's 89,905 transitions took 13:53 here, closing a
-median 57 % of the distance to the targets.
+(``--focus-shots``, the default), which leaves fewer genuine predecessors per node; its dataset's
+command is ``recipes/reproduce.py``'s ``DATASETS`` (what each dataset cost: ``results/README.md``).
 """
 
 from __future__ import annotations

@@ -47,11 +47,11 @@ class ChainShotOptions:
             (may be empty with ``back_push``).
         back_push: also shoot from where pushing the given state back (the same body, the opposite
             direction) leaves the chain (discrete pushes). The back push alone (``slides=()``, what
-            :func:`rtg.search.beam_search` uses) takes 48 % of the time on 96 ArtManip forward pushes
-            from p(s0) and recovers 53 of them within the gap tolerance, against 80.
+            :func:`rtg.search.beam_search` uses) takes about half the time and recovers fewer
+            forward pushes (``bench/chain_shot.py``).
         polish_miss: only shots that miss by at most this go on to the SQP (status ``"shot_missed"``
-            otherwise): on 8 ArtManip goal states every converged SQP started from a shot that
-            missed by < 1e-5, and none converged from shots whose own replay landed > 0.05 away.
+            otherwise): the SQP converges from shots that nearly land, not from far misses
+            (``bench/chain_shot.py``).
         give_up: ``(iteration, miss)`` pairs; a shot still missing by more than ``miss`` after
             ``iteration`` iterations stops there (``()``: every shot runs until it lands or stalls;
             ``bench/chain_shot.py`` measures the default against that).

@@ -17,8 +17,7 @@ and the transitions store the continuous action ``(x, y, Δx, Δy)`` that replay
 As in Algorithm 1 the best rank starts at infinity, so every pair expands its goal at least once,
 even when no single push brings its state closer to the target. ``patience`` > 1 lets a pair go
 on through that many depths without enough improvement (it keeps expanding its current top nodes;
-its best rank stays the best seen); ``patience=1`` is Algorithm 1. (On one round of 8 Gathering
-pairs, patience 3 left the median closure unchanged for 2.3× the transitions.)
+its best rank stays the best seen); ``patience=1`` is Algorithm 1.
 """
 
 from __future__ import annotations
@@ -194,11 +193,8 @@ def beam_search(
             replay lands within this mean object-centre distance of its successor.
         reverse: the reverse simulator (default ``ReverseSimulator(env, chain=ChainShotOptions(slides=()))``: in
             hinged scenes the chain shot starts only from the back push, not also from two
-            slid-back chains. Measured on 16 held-out ArtManip goal states with targets
-            (``bench/chain_shot.py``, one thread): 41 of the 46 rank-improving genuine
-            predecessors at 40 % of the time (26 % with ``focus_shots``); on 96 forward pushes
-            from p(s0) it recovers fewer, 53 within the gap tolerance against 80, at 48 % of the
-            time).
+            slid-back chains, which finds nearly every rank-improving predecessor in a fraction
+            of the time; ``bench/chain_shot.py`` measures both).
         max_candidates: candidates per reverse call (bounds memory; results agree to round-off).
         return_stats: also return a :class:`SearchStats`.
         progress: optional callable ``progress(transitions_added)`` called after each reverse call.
@@ -212,12 +208,9 @@ def beam_search(
         focus_shots: in hinged scenes, the reverse simulator's full chain shot goes only to the
             candidates whose shot starts closer to the pair's target than their node (the
             ``priority`` of :meth:`~rtg.reverse.ReverseSimulator.reverse`); the others stop early
-            (``ChainShotOptions.quick_give_up``). Measured on the goal states of 8 ArtManip pairs: 39 of the
-            41 genuine predecessors that improve on their node's rank start so, against 41 % of all
-            candidates, and they are the shots that land late (a median 12 LM iterations, 6 for the
-            other genuine ones). On 16 held-out goal states with targets (``bench/chain_shot.py``):
-            1.00 instead of 1.54 s per expansion, 41 rank-improving genuine predecessors with and
-            without, 51 genuine instead of 59.
+            (``ChainShotOptions.quick_give_up``): nearly every predecessor that improves on its
+            node's rank starts so, and those are the shots that land late (``bench/chain_shot.py``
+            measures the time per expansion and the predecessors found with and without).
 
     Returns:
         The transitions (see :func:`transitions`) plus ``depth`` (reverse steps from the goal,

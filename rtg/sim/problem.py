@@ -204,10 +204,9 @@ class StepProblem:
 
         A Newton step is exact for the stiff hinge penalty only to first order: turning a link by
         Δθ moves its anchor off the step's tangent by ~|a| Δθ²/2, which the penalty prices at k
-        times its square, so uncorrected steps zig-zag along the hinge valley (measured on 64
-        ArtManip pushes from p(s0), ``bench/forward.py``: 22.5 Newton iterations per sub-step
-        uncorrected, 8.6 corrected, 95 % of the pushes ending within 1e-6 of each other). The correction is the smallest move, in the metric of the
-        bodies' masses and moments, that brings the anchor offsets from ``r(p + step)`` to their
+        times its square, so uncorrected steps zig-zag along the hinge valley (``bench/forward.py``
+        counts the Newton iterations with and without). The correction is the smallest move, in the
+        metric of the bodies' masses and moments, that brings the anchor offsets from ``r(p + step)`` to their
         linearisation ``r(p) + J step``; it is skipped where some vertex would move further than
         the step itself moves one (so the broad phase's margin still covers the trial point) and
         where the hinges' Jacobian is rank deficient.
