@@ -78,6 +78,8 @@ def test_compiled_constraints_equal_the_torch_reference():
     scale = a.value.abs().max()
     assert (a.value - b.value).abs().max() <= 1e-12 * scale
     assert (a.own - b.own).abs().max() <= 1e-12 * a.own.abs().max()
+    # the previous poses' Jacobians: friction's is taken by central differences on the compiled path (1e-5 here)
+    assert (a.previous - b.previous).abs().max() <= 1e-4 * a.previous.abs().max()
 
 
 def test_stage_jacobians_match_finite_differences():

@@ -1,6 +1,8 @@
 """The compiled kernels of :mod:`rtg.sim.fast_push` against the torch terms they restate, one function at a
 time on random inputs: the barrier, the mollifier, the Newton direction, the overlap test, the lagged
-friction and Ψ with its gradient and exact Hessian (the end-to-end comparison is ``test_fast_push.py``)."""
+friction, Ψ with its gradient and exact Hessian, the tracking force and the hinges' second-order
+correction (the end-to-end comparison is ``test_fast_push.py``; the reverse step's Jacobians are
+compared in ``tests/reverse/test_reverse.py``)."""
 
 import math
 
@@ -105,3 +107,46 @@ def test_energy_gradient_exact_hessian_and_lagged_friction_match(scene):
                                    atol=1e-9 * float(reference.hess[b].abs().max()))
     assert compared >= 12
     assert sum(frictions) == int(problem.friction.b.numel()) > 0  # the same lagged friction stencils
+
+
+def test_tracking_force_matches_the_tracking_control_through_its_bound():
+    from rtg.sim.push import tracking_control
+
+    sim = Simulator(mixed_scene())
+    model, params = fp.compiled_model(sim)
+    gen = torch.Generator().manual_seed(4)
+    state = torch.zeros(64, sim.num_bodies, 6, dtype=f64)
+    state[:, 0, :3] = torch.randn(64, 3, generator=gen, dtype=f64)
+    target = state[:, 0, :3] + torch.randn(64, 3, generator=gen, dtype=f64) * torch.logspace(-4, 0, 64, dtype=f64)[:, None]
+    target[:, 2] = 0.0  # (the tracking law drives the pusher's angle to 0)
+    reference = bounded_force(tracking_control(sim, state, target), sim.params.force_bound, sim.params.torque_bound)
+    compiled, saturated = np.zeros((64, 3)), []
+    for b in range(64):
+        saturated.append(fp.tracking_force(state[b, :, :3].numpy(), float(target[b, 0]), float(target[b, 1]), params,
+                                           float(model.mass[0]), float(model.moment[0]), compiled[b]))
+    torch.testing.assert_close(torch.from_numpy(compiled), reference, rtol=1e-12, atol=1e-9)
+    assert 0 < sum(s != 0 for s in saturated) < 64  # small steps track exactly, large ones hit the bound
+
+
+def test_hinge_correction_matches_the_trial_point_of_the_torch_path():
+    sim = Simulator(hinged_chain(6))
+    model, _ = fp.compiled_model(sim)
+    gen = torch.Generator().manual_seed(5)
+    p = sim.scene.rest_poses.expand(32, -1, -1).clone()
+    p[:, 1:] += torch.randn(32, sim.num_bodies - 1, 3, generator=gen, dtype=f64) * 1e-3  # hinges slightly open
+    step = torch.randn(p.shape, generator=gen, dtype=f64) * torch.logspace(-4, -1, 32, dtype=f64)[:, None, None]
+    reference = StepProblem(sim.tensors, sim.params, p, p, torch.zeros(32, 3, dtype=f64)).trial_point(p, step)
+    hinges = model.joints.shape[0]
+    r0, jr0, along = np.empty(2 * hinges), np.empty((hinges, 2, 6)), np.empty(2 * hinges)
+    r, jr, gram = np.empty(2 * hinges), np.empty((hinges, 2, 6)), np.empty((2 * hinges, 2 * hinges))
+    radius = sim.tensors.radius.double()
+    compiled = []
+    for b in range(32):
+        pb, sb = p[b].numpy(), step[b].numpy()
+        fp._hinge_stencils(pb, model, r0, jr0)
+        fp._hinge_along(jr0, model, sb, along)
+        reach = float((step[b, :, :2].norm(dim=-1) + radius * step[b, :, 2].abs()).max())
+        compiled.append(torch.from_numpy(fp._hinge_correction(pb + sb, r0 + along, model, reach, r, jr, gram)))
+    compiled = torch.stack(compiled)
+    torch.testing.assert_close(compiled, reference, rtol=1e-10, atol=1e-12)
+    assert (reference - (p + step)).abs().amax((1, 2)).gt(1e-9).sum() > 16  # the correction acted on most
