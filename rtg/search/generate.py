@@ -9,6 +9,7 @@ least ``transitions``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import multiprocessing
@@ -30,13 +31,38 @@ from rtg.search.dataset import (finished_shards, load_dataset, read_metadata, re
 
 GENERATION_BACKENDS = ("processes", "ray")  # where the rounds of a generation run
 
+
+@dataclasses.dataclass(frozen=True)
+class SearchSettings:
+    """The :func:`rtg.search.beam_search` settings of a generation, with its defaults: two differ from
+    ``beam_search``'s own (breadth 8, and ``require_converged=False``: the replay alone decides)."""
+
+    breadth: int = 8
+    depth: int = 16
+    min_improvement: float = 0.0
+    gap_tolerance: float = GAP_TOLERANCE
+    patience: int = 1
+    candidates: int = 48  # (continuous actions only)
+    require_converged: bool = False
+    focus_shots: bool = True  # (hinged scenes only)
+
+    @classmethod
+    def of(cls, config: dict) -> SearchSettings:
+        """The settings a dataset's recorded ``config`` holds (the defaults for those it leaves out)."""
+        return cls(**{f.name: config[f.name] for f in dataclasses.fields(cls) if f.name in config})
+
+
+_DEFAULT = SearchSettings()
+
 __all__ = ["GENERATION_BACKENDS", "branching", "generate_dataset", "summary_table"]
 
-def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144, breadth: int = 8,
-                     depth: int = 16, min_improvement: float = 0.0, gap_tolerance: float = GAP_TOLERANCE, pairs: int = 8,
-                     seed: int = 0, progress: bool = True, patience: int = 1, action_mode: str = "discrete",
-                     candidates: int = 48, require_converged: bool = False, workers: int = 1,
-                     focus_shots: bool = True, backend: str = "processes") -> dict:
+def generate_dataset(out: str | Path, task: str = "gathering", transitions: int = 49144,
+                     breadth: int = _DEFAULT.breadth, depth: int = _DEFAULT.depth,
+                     min_improvement: float = _DEFAULT.min_improvement, gap_tolerance: float = _DEFAULT.gap_tolerance,
+                     pairs: int = 8, seed: int = 0, progress: bool = True, patience: int = _DEFAULT.patience,
+                     action_mode: str = "discrete", candidates: int = _DEFAULT.candidates,
+                     require_converged: bool = _DEFAULT.require_converged, workers: int = 1,
+                     focus_shots: bool = _DEFAULT.focus_shots, backend: str = "processes") -> dict:
     """Generate (or resume, or extend) the dataset at ``out``; returns its metadata.
 
     The dataset is rounds 0, 1, … up to the first at which it holds ``transitions``; round r is
@@ -52,10 +78,11 @@ def generate_dataset(out: str | Path, task: str = "gathering", transitions: int 
         task: one of ``rtg.TASKS``.
         transitions: stop once the dataset holds at least this many (>= 1).
         breadth, depth, min_improvement, gap_tolerance, patience, require_converged, focus_shots:
-            :func:`rtg.search.beam_search` settings (the beam ablation of the paper's Figure 9
-            varies breadth and depth). Two defaults differ from ``beam_search``'s: breadth 8, and
-            ``require_converged=False``, so that a candidate whose replay lands within
-            ``gap_tolerance`` is a node even where the SQP stalled short of its tolerance.
+            :func:`rtg.search.beam_search` settings (:class:`SearchSettings`; the beam ablation of
+            the paper's Figure 9 varies breadth and depth). Two defaults differ from
+            ``beam_search``'s: breadth 8, and ``require_converged=False``, so that a candidate whose
+            replay lands within ``gap_tolerance`` is a node even where the SQP stalled short of its
+            tolerance.
         pairs: pairs searched together in one round (>= 1).
         seed: base seed of the rounds (>= 0).
         progress: show a progress bar (transitions, rate, ETA).
@@ -132,9 +159,7 @@ def _generate(out: Path, config: dict, transitions: int, workers: int, progress:
     t_call, elapsed_before = time.perf_counter(), meta.get("elapsed_s", 0.0)  # wall time of the generate calls
     bar = tqdm(total=transitions, initial=min(held(), transitions), unit="tr", dynamic_ncols=True, mininterval=2.0,
                disable=not progress)
-    search = {k: config.get(k, default) for k, default in (
-        ("breadth", 8), ("depth", 16), ("min_improvement", 0.0), ("gap_tolerance", GAP_TOLERANCE), ("patience", 1),
-        ("candidates", 48), ("require_converged", False), ("focus_shots", True))}
+    search = dataclasses.asdict(SearchSettings.of(config))
     job = (str(out), config["task"], config["action_mode"], config["seed"], config["pairs"], search)
 
     def save() -> None:
