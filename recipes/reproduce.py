@@ -368,7 +368,10 @@ def main() -> None:
     runs = [r for r in runs if (not args.methods or r.name in args.methods)
             and (not args.learners or r.learner in args.learners)]
     for run in runs:
-        validate(run.config(args.out, interactions))
+        try:
+            validate(run.config(args.out, interactions))
+        except ValueError as error:
+            parser.error(f"{run.learner} {run.task} {run.name} seed {run.seed}: {error}")
 
     states = {run: status(run, args.out, interactions) for run in runs}
     for run, (state, reached) in states.items():
