@@ -261,15 +261,18 @@ def table(out: Path, runs: list[Run], budgets: dict[str, int]) -> str:
 
 
 def write_results(out: Path, interactions: int | None) -> None:
-    """The figures (a panel per task, ``<out>/figures/<metric>.png``), each task's ``summary.csv`` and
+    """The figures (a panel per task, ``<out>/figures/<metric>.png``, of the methods of ``main``,
+    ``baselines`` and ``table1``; each study has its own), each task's ``summary.csv`` and
     ``<out>/summary.md`` (a table of final success per experiment) of every run on disk under ``out``,
     whichever of them this call trained."""
     panels: dict[str, dict] = {}
+    core = {label(r.name) for name, experiment in EXPERIMENTS.items() if not name.startswith("figure")
+            for r in experiment.runs(list(TASKS), [0])}  # (the studies' own runs are in their own figures)
     for task in TASKS:
         panels[task], rows = {}, []
         for learner in (learner for learner in PRESETS if (out / learner / task).is_dir()):
             found, folders = read_runs(out / learner / task)
-            panels[task] |= {f"{name} ({learner})": seeds for name, seeds in found.items()}
+            panels[task] |= {f"{name} ({learner})": seeds for name, seeds in found.items() if name in core}
             rows += [[learner, *row] for row in summary_rows(found, folders)]
         if rows:
             (out / task).mkdir(parents=True, exist_ok=True)

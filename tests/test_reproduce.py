@@ -103,6 +103,11 @@ def test_a_study_gets_its_figure_and_summary_once_a_run_of_its_own_is_on_disk(tm
     summary = (out / "summary.md").read_text()
     assert "| rtg-ddqn-box2d (best) | 70.0 ± 10.0 % (2) |" in summary and "figures/figure6.png" in summary
     assert "figure7" not in summary and (out / "figures" / "figure6.png").exists()
+    drawn = {}
+    monkeypatch.setattr(reproduce, "draw", lambda panels, metric, path: drawn.setdefault(path.name, panels))
+    reproduce.write_results(out, None)
+    assert set(drawn["success_rate.png"]["artmanip"]) == {"rtg-ddqn (best)"}  # the study's runs: in its own
+    assert set(drawn["figure6.png"]["artmanip"]) == {"rtg-ddqn (best)", "rtg-ddqn-box2d (best)"}
     rows = list(csv.DictReader((out / "artmanip" / "figure6.csv").open()))
     assert sorted((r["method"], r["seed"]) for r in rows) == [("rtg-ddqn", "0"), ("rtg-ddqn-box2d", "0"),
                                                               ("rtg-ddqn-box2d", "1")]
