@@ -323,16 +323,17 @@ def write_study(out: Path, name: str, runs: list[Run]) -> None:
 
 def dataset_costs(runs: list[Run]) -> str:
     """Markdown: what each dataset of ``runs`` cost to generate and what its search reached (its metadata)."""
-    lines = ["| dataset | B | D | transitions | generation wall | nodes expanded | genuine predecessors per node "
-             "| median closure |", "|---" * 8 + "|"]
+    lines = ["| dataset | B | D | transitions | generation wall | nodes expanded | reverse solves "
+             "| genuine predecessors per node | median closure |", "|---" * 9 + "|"]
     for dataset in sorted({r.dataset for r in runs}):
         if not (Path(dataset) / "metadata.json").exists():
-            lines.append(f"| {dataset} | | | not generated | | | | |")
+            lines.append(f"| {dataset} | | | not generated | | | | | |")
             continue
         meta = read_metadata(Path(dataset))
         config, genuine = meta["config"], meta["branching"].get("genuine")  # (none without an expanded node)
         lines.append(f"| {dataset} | {config['breadth']} | {config['depth']} | {meta['transitions']:,} "
                      f"| {meta['wall_s'] / 60:.1f} min | {meta['expansions']:,} "
+                     f"| {sum(r['candidates'] for r in meta['rounds']):,} "
                      f"| {'–' if genuine is None else f'{genuine:.1f}'} "
                      f"| {100 * meta['closed_fraction_quantiles']['q50']:.0f} % |")
     return "\n".join(lines) + "\n"

@@ -118,3 +118,4 @@ def test_a_study_gets_its_figure_and_summary_once_a_run_of_its_own_is_on_disk(tm
     table = reproduce.dataset_costs([reproduce.Run("best", "gathering", "ddqn", "rtg", 0, search=(1, 1)),
                                      reproduce.Run("best", "gathering", "ddqn", "rtg", 0, search=(2, 4))])
     assert "| data/gathering-b1-d1 | 1 | 1 | 48 |" in table and "| data/gathering-b2-d4 | | | not generated |" in table
+    assert " min | 1 | 48 | " in table  # one node expanded, its 48 pushes reversed
