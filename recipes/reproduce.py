@@ -212,12 +212,13 @@ def ensure_datasets(runs: list[Run], out: Path, workers: int, on_ray: list[str])
 
 
 def seconds_per_interaction(run: Run, out: Path) -> float | None:
-    """Measured cost of one interaction of ``run``: the runs on disk of the same task and learner (else of the
-    learner on any task), each timed by its logged time split at its last evaluation; ``None`` without any."""
-    def rate(rows_of: list[dict]) -> list[float]:
-        return [sum(v for k, v in r.items() if k.startswith("time_")) / budget(r) for r in rows_of if r]
-    measured = (rate([last_row(f) for f in (out / run.learner / run.task).glob("*/seed*")])
-                or rate([last_row(f) for f in (out / run.learner).glob("*/*/seed*")]))
+    """Measured cost of one interaction of ``run``: the runs on disk of the same task, learner and method
+    (else of the task and learner, else of the learner on any task), each timed by its logged time split at
+    its last evaluation; ``None`` without any."""
+    def rate(pattern: str) -> list[float]:
+        rows = [last_row(f) for f in (out / run.learner).glob(pattern)]
+        return [sum(v for k, v in r.items() if k.startswith("time_")) / budget(r) for r in rows if r]
+    measured = rate(f"{run.task}/{run.name}/seed*") or rate(f"{run.task}/*/seed*") or rate("*/*/seed*")
     return statistics.median(measured) if measured else None
 
 
