@@ -7,10 +7,12 @@ Box2D's. Here rows of an RTG dataset are replayed, from their state and action, 
 gap (:func:`rtg.reverse.replay_gap`, mean object-centre distance) to the stored next state is taken:
 natively it is the dataset's determinism (0 on the machine that made it), in Box2D the gap between
 the simulators. The rewarded rows (the pushes into the goal) are replayed as well, and how many of
-them still reach the goal in Box2D is counted.
+them still reach the goal in Box2D is counted. ``--viscous`` adds a Box2D whose table friction is
+viscous damping, as this simulator's (``damping / dt`` per unit of mass and moment, no friction
+joints): how much of the gap is the table-friction model.
 
 Usage:
-    python bench/sim_gap.py [--task artmanip] [--rows 2000] [--dataset data/artmanip]
+    python bench/sim_gap.py [--task artmanip] [--rows 2000] [--dataset data/artmanip] [--viscous]
 
 Writes bench/results/sim_gap.json (a row per task) and results/<task>/sim_gap.png (the histograms).
 """
@@ -25,14 +27,24 @@ from pathlib import Path
 import torch
 
 import rtg
-from rtg.envs.dynamics import decode_discrete
+from rtg.envs.dynamics import Box2DDynamics, decode_discrete
 from rtg.reverse import replay_gap
 from rtg.search import GAP_TOLERANCE, load_dataset
 
 from task_results import write_task_rows  # bench/task_results.py, beside this file
 
 ROOT = Path(__file__).resolve().parents[1]
-SIMULATORS = ("native", "box2d")
+
+
+def simulators(task: str, viscous: bool) -> dict:
+    """The envs the rows are replayed in, by name: this simulator, the Box2D twin (and its viscous variant)."""
+    envs = {"native": rtg.make_env(task), "box2d": rtg.make_env(task, backend="box2d")}
+    if viscous:
+        env = envs["box2d-viscous"] = rtg.make_env(task, backend="box2d")
+        params = env.sim.params
+        env.dynamics = Box2DDynamics(env.sim, env.dynamics.stride, env.dynamics.substeps, table_friction=0.0,
+                                     damping=params.damping / params.dt)
+    return envs
 
 
 def replay(env, state: torch.Tensor, action: torch.Tensor, batch: int) -> torch.Tensor:
@@ -44,13 +56,13 @@ def replay(env, state: torch.Tensor, action: torch.Tensor, batch: int) -> torch.
     return torch.cat(out)
 
 
-def measure(task: str, dataset: Path, rows: int, batch: int, seed: int) -> tuple[dict, dict]:
+def measure(task: str, dataset: Path, rows: int, batch: int, seed: int, viscous: bool = False) -> tuple[dict, dict]:
     data = load_dataset(dataset, task, "discrete")
     generator = torch.Generator().manual_seed(seed)
     rewarded = (data["next", "reward"][:, 0] > 0).nonzero().flatten()
     picks = {"random rows": torch.randperm(data.shape[0], generator=generator)[:rows],
              "rewarded rows": rewarded[torch.randperm(rewarded.numel(), generator=generator)[:rows]]}
-    envs = {name: rtg.make_env(task, backend=name) for name in SIMULATORS}
+    envs = simulators(task, viscous)
     shown = dataset.relative_to(ROOT) if dataset.is_relative_to(ROOT) else dataset
     gaps, row = {}, {"task": task, "dataset": str(shown), "dataset_rows": data.shape[0]}
     for kind, index in picks.items():
@@ -77,9 +89,10 @@ def histogram(gaps: dict, task: str, path: Path, tolerance: float) -> None:
     import matplotlib.pyplot as plt
 
     kinds = sorted({kind for kind, _ in gaps})
+    names = list(dict.fromkeys(name for _, name in gaps))
     fig, axes = plt.subplots(1, len(kinds), figsize=(6 * len(kinds), 3.6), squeeze=False)
     for ax, kind in zip(axes[0], kinds):
-        for name in SIMULATORS:
+        for name in names:
             gap = gaps[kind, name].double()
             zero = int((gap == 0).sum())  # (a log scale has no place for them: counted in the legend)
             ax.hist(gap[gap > 0].log10().numpy(), bins=60, alpha=0.6,
@@ -87,7 +100,7 @@ def histogram(gaps: dict, task: str, path: Path, tolerance: float) -> None:
         ax.axvline(torch.tensor(tolerance).log10().item(), color="#cc3311", ls="--", label=f"tolerance {tolerance}")
         ax.set_xlabel("log10 replay gap to the dataset's next state (mean object-centre distance)")
         ax.set_ylabel("transitions")
-        ax.set_title(f"{task}: {kind} ({gaps[kind, SIMULATORS[0]].numel()})")
+        ax.set_title(f"{task}: {kind} ({gaps[kind, names[0]].numel()})")
         ax.legend(fontsize="small")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -101,20 +114,23 @@ def main() -> None:
     parser.add_argument("--rows", type=int, default=2000, help="rows replayed per kind (random, rewarded)")
     parser.add_argument("--batch", type=int, default=256, help="pushes per simulator call")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--viscous", action="store_true",
+                        help="also a Box2D with this simulator's viscous table friction")
     args = parser.parse_args()
     if args.rows < 1 or args.batch < 1:
         parser.error("--rows and --batch must be >= 1")
-    row, gaps = measure(args.task, args.dataset or ROOT / "data" / args.task, args.rows, args.batch, args.seed)
+    row, gaps = measure(args.task, args.dataset or ROOT / "data" / args.task, args.rows, args.batch, args.seed,
+                        args.viscous)
     figure = ROOT / "results" / args.task / "sim_gap.png"
     figure.parent.mkdir(parents=True, exist_ok=True)
     histogram(gaps, args.task, figure, GAP_TOLERANCE)
-    print(f"{'rows':>14} {'simulator':>9} {'q10':>9} {'median':>9} {'q90':>9} {'ms/push':>8}")
+    print(f"{'rows':>14} {'simulator':>13} {'q10':>9} {'median':>9} {'q90':>9} {'ms/push':>8}")
     for kind, name in gaps:
         key = f"{kind.split()[0]}_{name}"
         q = row[f"{key}_gap_quantiles"]
-        print(f"{kind:>14} {name:>9} {q['q10']:>9.2e} {q['q50']:>9.2e} {q['q90']:>9.2e} "
+        print(f"{kind:>14} {name:>13} {q['q10']:>9.2e} {q['q50']:>9.2e} {q['q90']:>9.2e} "
               f"{row[f'{key}_ms_per_push']:>8.2f}")
-    for name in SIMULATORS:
+    for name in dict.fromkeys(name for _, name in gaps):
         print(f"rewarded rows still reaching the goal in {name}: {100 * row[f'rewarded_{name}_still_succeed']:.1f} %")
     write_task_rows("sim_gap", [row], "python bench/sim_gap.py " + " ".join(sys.argv[1:]))
     print(f"wrote {figure}")

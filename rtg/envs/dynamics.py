@@ -73,9 +73,11 @@ class Box2DDynamics(NativeDynamics):
     seconds; every body is stopped when the push ends (quasi-static semantics, as natively).
     """
 
-    def __init__(self, sim: Simulator, stride: float, substeps: int, duration: float = 1.0, hz: float = 60.0):
+    def __init__(self, sim: Simulator, stride: float, substeps: int, duration: float = 1.0, hz: float = 60.0,
+                 table_friction: float = 1.0, damping: float = 0.0):
         super().__init__(sim, stride, substeps)
         self.duration, self.hz = float(duration), float(hz)
+        self.table_friction, self.damping = float(table_friction), float(damping)  # (see Box2DWorld)
 
     def continuous(self, state: torch.Tensor, start: torch.Tensor, displacement: torch.Tensor) -> PushOutcome:
         state = state.to(torch.float64)
@@ -84,7 +86,8 @@ class Box2DDynamics(NativeDynamics):
         valid = ~pusher_overlaps(self.sim, placed)
         out = state.clone()
         for b in valid.nonzero().flatten().tolist():
-            world = Box2DWorld(self.sim.scene, placed[b], friction=self.sim.friction, hz=self.hz)
+            world = Box2DWorld(self.sim.scene, placed[b], friction=self.sim.friction, hz=self.hz,
+                               table_friction=self.table_friction, damping=self.damping)
             world.push(tuple(start[b].tolist()), tuple(displacement[b].tolist()), self.duration)
             out[b] = world.state()
         out[:, :, 3:] = 0.0

@@ -44,8 +44,10 @@ class Box2DWorld:
         scene: the scene (body 0 the pusher).
         state: ``(N, 6)`` state to start from.
         friction: body-body Coulomb coefficient.
-        table_friction: μ g of the friction joints (force per unit mass).
+        table_friction: μ g of the friction joints (force per unit mass; 0: no friction joints).
         hz: simulation rate; velocity and position iterations are Box2D's usual 8 and 3.
+        damping: Box2D's linear and angular damping of the objects (1/s): a viscous table friction,
+            the kind this project's simulator has (its damping term is ``damping / dt`` per unit mass).
 
     Example:
         >>> import torch
@@ -56,7 +58,7 @@ class Box2DWorld:
     """
 
     def __init__(self, scene: Scene, state: torch.Tensor, friction: float = 0.3, table_friction: float = 1.0,
-                 hz: float = 60.0):
+                 hz: float = 60.0, damping: float = 0.0):
         b2 = _import_box2d()
         self.hz = hz
         self.world = b2.b2World(gravity=(0, 0), doSleep=True)
@@ -75,12 +77,14 @@ class Box2DWorld:
                 body = self.world.CreateKinematicBody(position=(x, y), angle=th, fixtures=fixtures)
                 body.bullet = True
             else:
-                body = self.world.CreateDynamicBody(position=(x, y), angle=th, fixtures=fixtures)
+                body = self.world.CreateDynamicBody(position=(x, y), angle=th, fixtures=fixtures,
+                                                    linearDamping=damping, angularDamping=damping)
                 m = body.mass
-                self.world.CreateFrictionJoint(bodyA=ground, bodyB=body, localAnchorA=(x, y), localAnchorB=(0, 0),
-                                               maxForce=table_friction * m,
-                                               maxTorque=table_friction * m * math.sqrt(body.inertia / m),
-                                               collideConnected=False)
+                if table_friction > 0:
+                    self.world.CreateFrictionJoint(bodyA=ground, bodyB=body, localAnchorA=(x, y),
+                                                   localAnchorB=(0, 0), maxForce=table_friction * m,
+                                                   maxTorque=table_friction * m * math.sqrt(body.inertia / m),
+                                                   collideConnected=False)
             self.bodies.append(body)
         for joint in scene.joints:
             self.world.CreateRevoluteJoint(bodyA=self.bodies[joint.body_a], bodyB=self.bodies[joint.body_b],
