@@ -277,8 +277,7 @@ def write_results(out: Path, interactions: int | None) -> None:
             rows += [[learner, *row] for row in summary_rows(found, folders)]
         if rows:
             (out / task).mkdir(parents=True, exist_ok=True)
-            with (out / task / "summary.csv").open("w", newline="") as f:
-                csv.writer(f).writerows([["learner", *SUMMARY_COLUMNS], *rows])
+            write_summary(out / task / "summary.csv", rows)
     panels = {task: found for task, found in panels.items() if found}
     out.mkdir(parents=True, exist_ok=True)
     if panels:
@@ -304,6 +303,12 @@ def write_results(out: Path, interactions: int | None) -> None:
     (out / "summary.md").write_text("\n".join(sections))
 
 
+def write_summary(path: Path, rows: list[list]) -> None:
+    """A summary CSV: a row per run, ``learner`` and then :data:`SUMMARY_COLUMNS` (plot.py's)."""
+    with path.open("w", newline="") as f:
+        csv.writer(f).writerows([["learner", *SUMMARY_COLUMNS], *rows])
+
+
 def write_study(out: Path, name: str, runs: list[Run]) -> None:
     """The success curves of a study's ``runs`` on disk (``<out>/figures/<name>.png``, a panel per task) and
     per task a row per run (``<out>/<task>/<name>.csv``, the columns of ``summary.csv``)."""
@@ -318,8 +323,7 @@ def write_study(out: Path, name: str, runs: list[Run]) -> None:
                                                             {(label(run.name), run.seed): run.folder(out)}))
     draw(panels, "success_rate", out / "figures" / f"{name}.png")
     for task, rows in tables.items():
-        with (out / task / f"{name}.csv").open("w", newline="") as f:
-            csv.writer(f).writerows([["learner", *SUMMARY_COLUMNS], *rows])
+        write_summary(out / task / f"{name}.csv", rows)
 
 
 def dataset_costs(runs: list[Run]) -> str:

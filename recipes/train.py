@@ -309,12 +309,12 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
     torch.manual_seed(cfg.seed)
     gamma = TABLE2_GAMMA[cfg.task] if cfg.gamma is None else cfg.gamma
     mode = "continuous" if cfg.algo == "td3" else "discrete"
-    shifts = {"terminate_outside": cfg.terminate_outside, "backend": cfg.simulator}
+    env_options = {"terminate_outside": cfg.terminate_outside, "backend": cfg.simulator}
     if cfg.method == "rtg_dr":
-        shifts["domain_randomization"] = (DOMAIN_RANDOMIZATION[cfg.task] if cfg.domain_randomization is None
+        env_options["domain_randomization"] = (DOMAIN_RANDOMIZATION[cfg.task] if cfg.domain_randomization is None
                                           else cfg.domain_randomization)
-    env = rtg.make_env(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed, action_mode=mode, **shifts)
-    eval_env = rtg.make_env(cfg.task, num_envs=cfg.eval_episodes, seed=cfg.eval_seed, action_mode=mode, **shifts)
+    env = rtg.make_env(cfg.task, num_envs=cfg.num_envs, seed=cfg.seed, action_mode=mode, **env_options)
+    eval_env = rtg.make_env(cfg.task, num_envs=cfg.eval_episodes, seed=cfg.eval_seed, action_mode=mode, **env_options)
     eval_states = eval_env.task.sample_initial_states(cfg.eval_episodes, torch.Generator().manual_seed(cfg.eval_seed))
 
     # ---- replay: online PER, plus the RTG dataset as the offline PER side and the reset pool
