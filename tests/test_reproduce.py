@@ -76,7 +76,8 @@ def test_the_studies_declare_their_simulator_dataset_and_folders():
     beams = {r.search: r for r in reproduce.EXPERIMENTS["figure9"].runs(["artmanip"], [0])}
     assert len(beams) == 12 and beams[None].dataset == "data/artmanip" and (8, 16) not in beams  # the task's own
     run = beams[2, 4]
-    assert (run.name, run.dataset, run.config(Path("results")).tag) == ("rtg-ddqn-b2-d4", "data/artmanip-b2-d4", "b2-d4")
+    assert (run.name, run.dataset, run.config(Path("results")).tag) == (
+        "rtg-ddqn-b2-d4", "data/artmanip-b2-d4", "b2-d4")
     assert run.generation == reproduce.DATASETS["artmanip"] + ["--breadth", "2", "--depth", "4"]
     assert run.folder(Path("results")) == Path("results/best/artmanip/rtg-ddqn-b2-d4/seed0")
     assert reproduce.EXPERIMENTS["figure8"].tasks == ("artmanip",) and reproduce.EXPERIMENTS["main"].tasks == (

@@ -117,7 +117,8 @@ def test_tracking_force_matches_the_tracking_control_through_its_bound():
     gen = torch.Generator().manual_seed(4)
     state = torch.zeros(64, sim.num_bodies, 6, dtype=f64)
     state[:, 0, :3] = torch.randn(64, 3, generator=gen, dtype=f64)
-    target = state[:, 0, :3] + torch.randn(64, 3, generator=gen, dtype=f64) * torch.logspace(-4, 0, 64, dtype=f64)[:, None]
+    reach = torch.logspace(-4, 0, 64, dtype=f64)[:, None]  # from tracked exactly to far past the force bound
+    target = state[:, 0, :3] + torch.randn(64, 3, generator=gen, dtype=f64) * reach
     target[:, 2] = 0.0  # (the tracking law drives the pusher's angle to 0)
     reference = bounded_force(tracking_control(sim, state, target), sim.params.force_bound, sim.params.torque_bound)
     compiled, saturated = np.zeros((64, 3)), []
