@@ -47,6 +47,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 from tqdm import tqdm
 
 import rtg
@@ -54,6 +55,7 @@ from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY,
                        StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql,
                        make_dqn, make_td3, random_transitions, rcg_stages, scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
+from rtg.envs import PushEnv
 from rtg.envs.dynamics import DYNAMICS_BACKENDS
 from rtg.files import atomic_write_text, exclusive_lock
 from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info
@@ -387,8 +389,7 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
             rb.offline.load_state_dict(ckpt["offline"])
         env.rng.set_state(ckpt["env_rng"])
         torch.set_rng_state(ckpt["torch_rng"])
-        td = env.reset(ckpt["td"].clone(), set_state=True)  # (reset writes into its input)
-        td["step_count"] = ckpt["td"]["step_count"]  # the episodes continue where they were
+        td = _continued_episodes(env, ckpt["td"], fresh=td)
         if curriculum is not None:
             curriculum.load_state_dict(ckpt["curriculum"])
         budget, interactions, grad_steps, next_eval = (ckpt[k] for k in ("budget", "interactions", "grad_steps",
@@ -525,6 +526,21 @@ class MetricsLog:
             w.writeheader()
             w.writerows(self.rows)
         atomic_write_text(self.csv, table.getvalue())
+
+
+def _continued_episodes(env: PushEnv, saved: TensorDict, fresh: TensorDict) -> TensorDict:
+    """The checkpoint's episodes, continued where they were. An episode whose saved state the env does
+    not admit (a hinge torn open by a push stopped at Newton's former cap of 100 iterations) restarts
+    from its state in ``fresh``, a just-reset TensorDict."""
+    kept = env.task.admissible(saved["state"].to("cpu", torch.float64)).to(saved.device)
+    if not kept.all():
+        print(f"restarting the episodes of envs {(~kept).nonzero().flatten().tolist()}: their saved states are "
+              "not admissible (task.admissible)")
+    restored = saved.clone()  # (reset writes into its input)
+    restored["state"] = torch.where(kept[:, None, None], saved["state"], fresh["state"].to(saved.device))
+    td = env.reset(restored, set_state=True)
+    td["step_count"] = torch.where(kept[:, None], saved["step_count"], 0)
+    return td
 
 
 def _wandb(cfg: Config, run: Path):

@@ -32,6 +32,9 @@ class NewtonOptions:
 
     Attributes:
         max_iterations: iteration cap; elements that hit it come back with ``converged=False``.
+            A sub-step of a push that jams a hinged chain can need a few hundred; stopped at 100,
+            the returned poses tear a hinge open by up to 15× the tolerance and the chain stays
+            jammed (``bench/push_convergence.py``).
         tolerance: convergence threshold on the largest vertex displacement of a Newton step
             (length units; raised to ``1e-5`` in float32).
         max_step: trust region on every vertex's displacement per iteration, further capped at
@@ -54,7 +57,7 @@ class NewtonOptions:
         'exact'
     """
 
-    max_iterations: int = 100
+    max_iterations: int = 1000
     tolerance: float = 1e-9
     max_step: float = 0.2
     max_rotation: float = 0.5

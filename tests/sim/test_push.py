@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+import rtg
 from rtg.sim import Scene, Simulator, drive_pusher, polygons_overlap, push, pusher_start, rectangle, regular_polygon
 
 from rtg.sim.catalog import hinged_chain, mixed_scene
@@ -134,3 +135,26 @@ def test_hinged_chain_stays_intact_and_free_of_overlaps():
     print(f"worst hinge residual after pushes: {worst:.2e}")
     assert worst < 1e-3
     assert (s[:, 1:, :2] - scene.rest_poses[1:, :2]).norm(dim=-1).max() > 0.5  # the chain did move
+
+
+# An ArtManip state (pusher, then the six links) and a push whose 7th sub-step jams the chain: Newton
+# needs a few hundred iterations there; stopped at 100 it left a hinge open by 5.5e-3 (5× the tolerance).
+_JAM_POSES = [-1.7062927781346426, -0.3874062785387594, -0.044665878282399825, -2.0376008127811365, 0.368395221523585,
+              0.6430048261826318, -1.2632744219027126, 0.4623029749348138, -0.4016279571276964, -1.2894270061534598,
+              0.19367498811555878, -2.9340728740940367, -1.300369442702999, -0.03362422172857424, -0.30372972116866537,
+              -0.46685684016427037, -0.36618898301510433, -0.4555441158434186, 0.35361698176514894,
+              -0.39345924948167216, 0.38909418899770315]
+_JAM_START, _JAM_DISPLACEMENT = [-0.5275461178863132, 0.36839522152358484], [-2.0, 0.0]
+
+
+@pytest.mark.parametrize("backend", ["compiled", "torch"])
+def test_a_push_that_jams_the_chain_converges_and_keeps_its_hinges_closed(backend):
+    env = rtg.make_env("artmanip")
+    task, sim = env.task, env.sim
+    state = torch.zeros(1, 7, 6, dtype=f64)
+    state[0, :, :3] = torch.tensor(_JAM_POSES, dtype=f64).reshape(7, 3)
+    start, disp = torch.tensor([_JAM_START], dtype=f64), torch.tensor([_JAM_DISPLACEMENT], dtype=f64)
+    out = drive_pusher(sim, state, start, disp, substeps=10, backend=backend)
+    assert out.converged.item()
+    assert hinge_separation(task.scene, out.state).max() < 1e-3
+    assert task.admissible(out.state).item()
