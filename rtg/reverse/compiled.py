@@ -3,9 +3,9 @@
 :class:`rtg.reverse.trajectory.PushTrajectory` needs, for every candidate and sub-step k, the
 forward step's optimality condition ``Λ_k = ∇Ψ(p_k; p_{k-1}, c_k)``, its Jacobians in p_k, p_{k-1}
 and the pusher start q, and a collision test of every stage. This module evaluates them with the
-very functions the compiled forward push runs (:mod:`rtg.sim.fast_push`: ``_energy``,
-``_lag_friction``, ``tracking_force``, ``_overlap``), in parallel over candidates × sub-steps, so the
-constraints are literally what forward replay solves. The torch implementation in
+very functions the compiled forward push runs (``energy_compiled`` and ``tracking_force`` of
+:mod:`rtg.sim.fast_push`, ``lagged_friction_compiled``, ``overlaps_compiled``), in parallel over
+candidates × sub-steps, so the constraints are literally what forward replay solves. The torch implementation in
 :mod:`rtg.reverse.trajectory` stays the reference; ``tests/reverse`` checks the two agree.
 
 Derivatives: ∂Λ/∂p_k is the exact Hessian of Ψ; ∂Λ/∂p_{k-1} and ∂Λ/∂q are closed forms for the
@@ -22,9 +22,9 @@ import math
 import numba as nb
 import numpy as np
 
-from rtg.sim.fast_push import (
-    _energy, _friction, _lag_friction, _overlap, compiled_model, max_friction_stencils, tracking_force,
-)
+from rtg.sim.fast_push import compiled_model, energy_compiled, max_friction_stencils, tracking_force
+from rtg.sim.geometry import overlaps_compiled
+from rtg.sim.terms.two_point import friction_compiled, lagged_friction_compiled
 
 __all__ = ["compiled_model", "stage_residuals", "trajectory_overlaps"]
 
@@ -53,8 +53,8 @@ def _stages(poses, q, disp, model, params, order, value, d_next, d_cur, d_q):
         fric = np.zeros((max_fric, 10))
         saturated = tracking_force(p0, q[e, k, 0] + frac * disp[e, 0], q[e, k, 1] + frac * disp[e, 1], params,
                                    mass[0], moment[0], force)
-        nfric = _lag_friction(p0, model, fric)
-        if _energy(p1, p0, force, model, fric, nfric, grad, hess, order) == np.inf:
+        nfric = lagged_friction_compiled(p0, model, fric)
+        if energy_compiled(p1, p0, force, model, fric, nfric, grad, hess, order) == np.inf:
             value[e, k] = np.inf  # a vertex inside a body: no forward step ends here
             continue
         value[e, k] = grad
@@ -81,9 +81,9 @@ def _stages(poses, q, disp, model, params, order, value, d_next, d_cur, d_q):
             for sign, out in ((1.0, plus), (-1.0, minus)):
                 shifted = p0.copy()
                 shifted[m // 3, m % 3] += sign * _FD_STEP
-                count = _lag_friction(shifted, model, fric)
+                count = lagged_friction_compiled(shifted, model, fric)
                 out[:] = 0.0
-                _friction(p1, fric, count, slip, out, hess, 1, g6, h6)
+                friction_compiled(p1, fric, count, slip, out, hess, 1, g6, h6)
             for r in range(3 * n):
                 d_cur[e, k, r, m] += (plus[r] - minus[r]) / (2 * _FD_STEP)
 
@@ -94,7 +94,7 @@ def _overlaps(poses, model, out):
     for e in nb.prange(bsz):
         hit = False
         for k in range(stages):
-            if _overlap(poses[e, k].copy(), model):
+            if overlaps_compiled(poses[e, k].copy(), model):
                 hit = True
                 break
         out[e] = hit

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba as nb
+import numpy as np
 import torch
 
 __all__ = [
@@ -19,6 +21,7 @@ __all__ = [
     "wrap_angle",
     "transform_points",
     "polygons_overlap",
+    "overlaps_compiled",
     "edge_normals",
 ]
 
@@ -245,3 +248,43 @@ def _next_real_vertex(verts: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     count = mask.sum(-1, keepdim=True)
     nxt_idx = torch.where(idx + 1 < count, idx + 1, torch.zeros_like(idx))
     return torch.gather(verts, -2, nxt_idx[..., None].expand(verts.shape))
+
+
+@nb.njit(cache=True)
+def overlaps_compiled(p, model):
+    """The compiled :func:`polygons_overlap` over a scene's collision pairs at poses ``p (N, 3)`` (those whose
+    bounding circles intersect): whether any pair overlaps. ``model``: :class:`rtg.sim.fast_push.CompiledModel`."""
+    verts, nverts, radius, pairs = model.vertices, model.num_vertices, model.radius, model.pairs
+    for q in range(pairs.shape[0]):
+        i, j = pairs[q, 0], pairs[q, 1]
+        cx, cy, reach = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], radius[i] + radius[j]
+        if cx * cx + cy * cy >= reach * reach:
+            continue
+        wi = np.empty((nverts[i], 2))
+        wj = np.empty((nverts[j], 2))
+        for w, k in ((wi, i), (wj, j)):
+            c, s = math.cos(p[k, 2]), math.sin(p[k, 2])
+            for v in range(nverts[k]):
+                w[v, 0] = c * verts[k, v, 0] - s * verts[k, v, 1] + p[k, 0]
+                w[v, 1] = s * verts[k, v, 0] + c * verts[k, v, 1] + p[k, 1]
+        separated = False
+        for w in (wi, wj):
+            m = w.shape[0]
+            for e in range(m):
+                e1 = e + 1 if e + 1 < m else 0
+                nx, ny = w[e1, 1] - w[e, 1], w[e, 0] - w[e1, 0]  # an outward normal (unnormalised)
+                amin, amax, bmin, bmax = np.inf, -np.inf, np.inf, -np.inf
+                for v in range(wi.shape[0]):
+                    d = wi[v, 0] * nx + wi[v, 1] * ny
+                    amin, amax = min(amin, d), max(amax, d)
+                for v in range(wj.shape[0]):
+                    d = wj[v, 0] * nx + wj[v, 1] * ny
+                    bmin, bmax = min(bmin, d), max(bmax, d)
+                if amax <= bmin or bmax <= amin:
+                    separated = True
+                    break
+            if separated:
+                break
+        if not separated:
+            return True
+    return False

@@ -1,8 +1,8 @@
-"""The compiled kernels of :mod:`rtg.sim.fast_push` against the torch terms they restate, one function at a
-time on random inputs: the barrier, the mollifier, the Newton direction, the overlap test, the lagged
-friction, Ψ with its gradient and exact Hessian, the tracking force and the hinges' second-order
-correction (the end-to-end comparison is ``test_fast_push.py``; the reverse step's Jacobians are
-compared in ``tests/reverse/test_reverse.py``)."""
+"""The compiled forms of the physics (``*_compiled`` beside each term, and :mod:`rtg.sim.fast_push`) against
+the torch forms they restate, one function at a time on random inputs: the barrier, the mollifier, each
+energy term, the Newton direction, the overlap test, the lagged friction, Ψ with its gradient and exact
+Hessian, the tracking force and the hinges' second-order correction (the end-to-end comparison is
+``test_fast_push.py``; the reverse step's Jacobians are compared in ``tests/reverse/test_reverse.py``)."""
 
 import math
 
@@ -10,15 +10,20 @@ import numpy as np
 import pytest
 import torch
 
-from rtg.sim import Simulator, push
+from rtg.sim import Simulator, push, rectangle
 from rtg.sim import fast_push as fp
 from rtg.sim.catalog import hinged_chain, mixed_scene
 from rtg.sim.newton import _newton_direction
 from rtg.sim.placement import overlapping_pairs, random_placements
-from rtg.sim.problem import StepProblem
-from rtg.sim.terms.barrier import barrier
-from rtg.sim.terms.body import bounded_force
-from rtg.sim.terms.mollifier import friction_mollifier
+from rtg.sim.problem import StepProblem, edge_data
+from rtg.sim.geometry import overlaps_compiled, transform_points
+from rtg.sim.terms.barrier import barrier, barrier_compiled
+from rtg.sim.terms.body import bounded_force, damping, damping_compiled
+from rtg.sim.terms.contact import contact_stencil_compiled, contact_stencils
+from rtg.sim.terms.kinematics import rotate
+from rtg.sim.terms.mollifier import friction_mollifier, friction_mollifier_compiled
+from rtg.sim.terms.two_point import (friction_compiled, friction_stencils, hinge_compiled, hinge_stencils,
+                                     lagged_friction_compiled)
 
 f64 = torch.float64
 
@@ -28,12 +33,88 @@ def test_barrier_and_mollifier_values_and_derivatives_match():
     s_hat, eps = 4e-4, 1e-3
     s = torch.rand(400, generator=gen, dtype=f64) * 2 * s_hat + 1e-9  # inside and beyond the activation distance
     y = torch.rand(400, generator=gen, dtype=f64) * 3 * eps
-    for reference, kernel, x, scale in ((barrier(s, s_hat), fp._barrier, s, s_hat),
-                                        (friction_mollifier(y, eps), fp._mollifier, y, eps)):
+    for reference, kernel, x, scale in ((barrier(s, s_hat), barrier_compiled, s, s_hat),
+                                        (friction_mollifier(y, eps), friction_mollifier_compiled, y, eps)):
         compiled = torch.tensor([kernel(float(v), scale) for v in x], dtype=f64)  # (400, 3)
         for k in range(3):
             torch.testing.assert_close(compiled[:, k], reference[k], rtol=1e-12, atol=1e-12 * reference[k].abs().max())
 
+
+
+def _pair_poses(gen: torch.Generator, count: int, spread: float) -> torch.Tensor:
+    """``(count, 2, 3)`` poses of a body pair: body 1 within ``spread`` of body 0, any orientations."""
+    pose = torch.randn(count, 2, 3, generator=gen, dtype=f64)
+    pose[:, 1, :2] = pose[:, 0, :2] + spread * torch.randn(count, 2, generator=gen, dtype=f64)
+    return pose
+
+
+def _stencil(kernel, pose: torch.Tensor, *args) -> tuple[float, torch.Tensor, torch.Tensor]:
+    """Value, gradient (6,) and Hessian (6, 6) of a compiled pair kernel for bodies 0 and 1 of ``pose (2, 3)``."""
+    grad, hess, g6, h6 = np.zeros(6), np.zeros((6, 6)), np.empty(6), np.zeros((6, 6))
+    value = kernel(pose.numpy(), *args, grad, hess, 2, g6, h6)
+    return value, torch.from_numpy(grad), torch.from_numpy(hess)
+
+
+def _assert_stencils_close(compiled: list, value, grad, hess):
+    torch.testing.assert_close(torch.tensor([c[0] for c in compiled], dtype=f64), value, rtol=1e-12, atol=1e-12)
+    for name, k, reference in (("gradient", 1, grad), ("Hessian", 2, hess)):
+        got = torch.stack([c[k] for c in compiled])
+        torch.testing.assert_close(got, reference, rtol=1e-11, atol=1e-11 * float(reference.abs().max()), msg=name)
+
+
+def test_damping_and_hinge_terms_match_with_exact_hessians():
+    gen = torch.Generator().manual_seed(4)
+    p, p0 = torch.randn(32, 5, 3, generator=gen, dtype=f64), torch.randn(32, 5, 3, generator=gen, dtype=f64)
+    mass, moment = torch.rand(5, generator=gen, dtype=f64) + 0.5, torch.rand(5, generator=gen, dtype=f64) + 0.1
+    value, grad, hess_diag = damping(p, p0, mass, moment, dt=0.1, coefficient=0.7, project=False)
+    for b in range(32):
+        g, h, total = np.zeros(15), np.zeros((15, 15)), 0.0
+        for k in range(5):
+            total += damping_compiled(p[b].numpy(), p0[b].numpy(), k, float(mass[k]), float(moment[k]), 0.1, 0.7, g, h, 2)
+        assert total == pytest.approx(float(value[b]), rel=1e-12)
+        torch.testing.assert_close(torch.from_numpy(g), grad[b].reshape(-1), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(torch.from_numpy(h), torch.diag(hess_diag[b].reshape(-1)), rtol=1e-12, atol=1e-12)
+    pose = _pair_poses(gen, 32, 0.5)
+    a, b = torch.randn(32, 2, generator=gen, dtype=f64), torch.randn(32, 2, generator=gen, dtype=f64)
+    value, grad, hess, _ = hinge_stencils(pose[:, 0], a, pose[:, 1], b, stiffness=5e6, project=False)
+    compiled = [_stencil(hinge_compiled, pose[e], 0, *a[e].tolist(), 1, *b[e].tolist(), 5e6) for e in range(32)]
+    _assert_stencils_close(compiled, value, grad, hess)
+
+
+def test_friction_and_contact_stencils_match_with_exact_hessians():
+    gen = torch.Generator().manual_seed(5)
+    pose = _pair_poses(gen, 64, 0.5)
+    vertex, point = torch.randn(64, 2, generator=gen, dtype=f64), torch.randn(64, 2, generator=gen, dtype=f64)
+    angle = torch.rand(64, generator=gen, dtype=f64) * 2 * math.pi
+    tangent = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    normal_force, mu, eps = torch.rand(64, generator=gen, dtype=f64) * 100, torch.full((64,), 0.3, dtype=f64), 0.5
+    value, grad, hess = friction_stencils(pose[:, 0], vertex, pose[:, 1], point, tangent, normal_force, mu, eps,
+                                          project=False)  # eps wide enough that stick and slip both occur
+    fric = torch.cat([torch.tensor([[0.0, 1.0]], dtype=f64).expand(64, 2), vertex, point, tangent,
+                      normal_force[:, None], mu[:, None]], -1)
+    compiled = [_stencil(lambda pe, *rest: friction_compiled(pe, fric[e:e + 1].numpy(), 1, eps, *rest), pose[e])
+                for e in range(64)]
+    _assert_stencils_close(compiled, value, grad, hess)
+
+    box = rectangle(0.8, 0.5)  # body j; the vertex of body i comes within the barrier's reach of it
+    verts = torch.zeros(2, 4, 2, dtype=f64)
+    verts[1] = box.vertices.to(f64)
+    edges = [e[None].expand(64, *e.shape) for e in edge_data(verts[1])]
+    s_hat, kappa = 0.04, 1e3
+    corner = torch.randint(4, (64,), generator=gen)
+    along = torch.rand(64, 1, generator=gen, dtype=f64) * (torch.arange(64) % 2)[:, None]  # half exactly at a corner
+    on_box = verts[1, corner] + along * (verts[1, (corner + 1) % 4] - verts[1, corner])
+    outward = on_box / on_box.norm(dim=-1, keepdim=True) * (0.02 + 0.15 * torch.rand(64, 1, generator=gen, dtype=f64))
+    pose = _pair_poses(gen, 64, 1.0)
+    world = transform_points((on_box + outward)[:, None], pose[:, 1])[:, 0]  # a point near body j, world frame
+    vertex = rotate(-pose[:, 0, 2], world - pose[:, 0, :2])  # that point as a vertex of body i
+    value, grad, hess, closest = contact_stencils(pose[:, 0], vertex, pose[:, 1], edges, kappa, s_hat, project=False)
+    assert (closest.sq_dist < s_hat).float().mean() > 0.5 and closest.on_edge.any() and (~closest.on_edge).any()
+    nverts = np.array([4, 4])
+    compiled = [_stencil(lambda pe, g, h, order, g6, h6: contact_stencil_compiled(
+        pe, 0, 1, float(vertex[e, 0]), float(vertex[e, 1]), verts.numpy(), nverts, kappa, s_hat, g, h, order, g6, h6,
+        np.empty((2, 6))), pose[e]) for e in range(64)]
+    _assert_stencils_close(compiled, value, grad, hess)
 
 def test_newton_direction_matches_on_positive_definite_and_indefinite_hessians():
     gen = torch.Generator().manual_seed(1)
@@ -60,7 +141,7 @@ def test_overlap_test_agrees_with_the_exact_separating_axis_check(scene):
         state = random_placements(sim, 64, gen, half_width=1.6)
     state[:, 1:, :3] += torch.randn(64, sim.num_bodies - 1, 3, generator=gen, dtype=f64) * torch.tensor([0.3, 0.3, 0.5])
     reference = overlapping_pairs(sim, state).any(-1)
-    compiled = torch.tensor([fp._overlap(s[:, :3].numpy(), model) for s in state])
+    compiled = torch.tensor([overlaps_compiled(s[:, :3].numpy(), model) for s in state])
     assert torch.equal(compiled, reference)
     assert 0 < int(reference.sum()) < 64  # both outcomes are exercised
 
@@ -92,10 +173,10 @@ def test_energy_gradient_exact_hessian_and_lagged_friction_match(scene):
     compared, frictions = 0, []
     for b in range(16):
         fric = np.zeros((fp.max_friction_stencils(model), 10))
-        count = fp._lag_friction(p0[b].numpy(), model, fric)
+        count = lagged_friction_compiled(p0[b].numpy(), model, fric)
         frictions.append(count)
         grad, hess = np.zeros(n), np.zeros((n, n))
-        value = fp._energy(p[b].numpy(), p0[b].numpy(), force[b].numpy(), model, fric, count, grad, hess, 2)
+        value = fp.energy_compiled(p[b].numpy(), p0[b].numpy(), force[b].numpy(), model, fric, count, grad, hess, 2)
         if not math.isfinite(reference.value[b]):  # (a vertex inside a body: both say so)
             assert value == math.inf
             continue

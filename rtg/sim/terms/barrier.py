@@ -8,9 +8,12 @@ ablation; it pushes every pair apart however far they are).
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import torch
 
-__all__ = ["BARRIERS", "barrier"]
+__all__ = ["BARRIERS", "barrier", "barrier_compiled"]
 
 BARRIERS = ("ipc", "log")
 
@@ -46,3 +49,14 @@ def barrier(s: torch.Tensor, s_hat: float, kind: str = "ipc") -> tuple[torch.Ten
     if kind == "log":
         return -0.5 * torch.log(s), -0.5 / s, 0.5 / (s * s)
     raise ValueError(f"barrier must be one of {BARRIERS}, got {kind!r}")
+
+
+@nb.njit(cache=True)
+def barrier_compiled(s, s_hat):
+    """The compiled ``ipc`` :func:`barrier` of one squared distance ``s``: ``(b, b', b'')``."""
+    if s >= s_hat:
+        return 0.0, 0.0, 0.0
+    r = s / s_hat
+    log_r = math.log(r)
+    ds = s_hat - s
+    return -ds * ds * log_r, ds * (2 * log_r + 1 - 1 / r), (1 / r) * (1 / r + 2) - 2 * log_r - 3

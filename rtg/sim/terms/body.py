@@ -15,9 +15,12 @@ projected variant clamps it at 0.
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import torch
 
-__all__ = ["inertia", "damping", "external_force", "bounded_force"]
+__all__ = ["inertia", "damping", "damping_compiled", "external_force", "bounded_force"]
 
 
 def inertia(p1, p0, pm, mass, moment, dt: float, project: bool = True):
@@ -71,3 +74,21 @@ def external_force(p1, control, force_bound: float, torque_bound: float):
     grad = torch.zeros_like(p1)
     grad[..., 0, :] = -force
     return value, grad, torch.zeros_like(p1)
+
+
+@nb.njit(cache=True)
+def damping_compiled(p, p0, k, mass, moment, dt, coefficient, grad, hess, order):
+    """The compiled :func:`damping` of body ``k`` (its ``mass`` and ``moment``): returns its value
+    and accumulates its gradient and exact Hessian when ``order`` asks."""
+    kl, kr = coefficient * mass / dt**2, coefficient * moment / dt**2
+    dcx, dcy, dth = p[k, 0] - p0[k, 0], p[k, 1] - p0[k, 1], p[k, 2] - p0[k, 2]
+    half = math.sin(dth / 2)
+    if order >= 1:
+        grad[3 * k] += kl * dcx
+        grad[3 * k + 1] += kl * dcy
+        grad[3 * k + 2] += kr * math.sin(dth)
+    if order >= 2:
+        hess[3 * k, 3 * k] += kl
+        hess[3 * k + 1, 3 * k + 1] += kl
+        hess[3 * k + 2, 3 * k + 2] += kr * math.cos(dth)
+    return 0.5 * kl * (dcx * dcx + dcy * dcy) + 2 * kr * half * half

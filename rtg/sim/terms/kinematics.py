@@ -14,9 +14,15 @@ rule: ``∇²φ(x(p)) = Jᵀ ∇²φ J + Σ_k (∇φ)_k ∇²x_k``.
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import torch
 
-__all__ = ["perp", "pull_back_gradient", "pull_back_hessian", "psd_project", "rotate", "world_offset", "relative_position"]
+__all__ = [
+    "perp", "pull_back_gradient", "pull_back_hessian", "psd_project", "rotate", "world_offset", "relative_position",
+    "scatter_stencil_compiled", "world_offset_compiled", "world_offset_jacobian_compiled",
+]
 
 
 def perp(v: torch.Tensor) -> torch.Tensor:
@@ -108,3 +114,38 @@ def pull_back_hessian(jac: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     a0 = j0 * h[..., 0, 0, None] + j1 * h[..., 1, 0, None]  # (Jᵀ H)[:, 0]
     a1 = j0 * h[..., 0, 1, None] + j1 * h[..., 1, 1, None]
     return a0[..., :, None] * j0[..., None, :] + a1[..., :, None] * j1[..., None, :]
+
+
+@nb.njit(cache=True)
+def scatter_stencil_compiled(grad, hess, i, j, g6, h6, order):
+    """Add a pair stencil's gradient ``g6`` (and, with ``order`` 2, Hessian ``h6``) into the dofs of bodies i and j."""
+    dofs = (3 * i, 3 * i + 1, 3 * i + 2, 3 * j, 3 * j + 1, 3 * j + 2)
+    for a in range(6):
+        grad[dofs[a]] += g6[a]
+        if order >= 2:
+            for b in range(6):
+                hess[dofs[a], dofs[b]] += h6[a, b]
+
+
+@nb.njit(cache=True)
+def world_offset_compiled(p, i, ax, ay, j, bx, by):
+    """The compiled :func:`world_offset` ``r = X(a, p_i) - X(b, p_j)`` of one pair, as two numbers."""
+    ci, si = math.cos(p[i, 2]), math.sin(p[i, 2])
+    cj, sj = math.cos(p[j, 2]), math.sin(p[j, 2])
+    return (ci * ax - si * ay + p[i, 0] - (cj * bx - sj * by + p[j, 0]),
+            si * ax + ci * ay + p[i, 1] - (sj * bx + cj * by + p[j, 1]))
+
+
+@nb.njit(cache=True)
+def world_offset_jacobian_compiled(p, i, ax, ay, j, bx, by, jr):
+    """Writes ``∂r/∂(p_i, p_j)`` of r = X(a, p_i) - X(b, p_j) into ``jr (2, 6)`` (stencil order);
+    returns the rotated anchors ``(R_i a, R_j b)`` as four numbers."""
+    ci, si = math.cos(p[i, 2]), math.sin(p[i, 2])
+    cj, sj = math.cos(p[j, 2]), math.sin(p[j, 2])
+    rax, ray = ci * ax - si * ay, si * ax + ci * ay
+    rbx, rby = cj * bx - sj * by, sj * bx + cj * by
+    jr[:, :] = 0.0
+    jr[0, 0], jr[1, 1], jr[0, 3], jr[1, 4] = 1.0, 1.0, -1.0, -1.0
+    jr[0, 2], jr[1, 2] = -ray, rax
+    jr[0, 5], jr[1, 5] = rby, -rbx
+    return rax, ray, rbx, rby

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import numba as nb
 import torch
 
-__all__ = ["friction_mollifier"]
+__all__ = ["friction_mollifier", "friction_mollifier_compiled"]
 
 
 def friction_mollifier(y: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -24,3 +25,11 @@ def friction_mollifier(y: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch
     f1 = torch.where(inside, yc / eps * (2 - yc / eps), torch.ones_like(y))
     f2 = torch.where(inside, 2 / eps * (1 - yc / eps), torch.zeros_like(y))
     return f0, f1, f2
+
+
+@nb.njit(cache=True)
+def friction_mollifier_compiled(y, eps):
+    """The compiled :func:`friction_mollifier` of one slip magnitude ``y``: ``(f0, f0', f0'')``."""
+    if y < eps:
+        return -y**3 / (3 * eps**2) + y**2 / eps + eps / 3, y / eps * (2 - y / eps), 2 / eps * (1 - y / eps)
+    return y, 1.0, 0.0
