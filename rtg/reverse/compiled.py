@@ -8,11 +8,12 @@ very functions the compiled forward push runs (``energy_compiled`` and ``trackin
 candidates × sub-steps, so the constraints are literally what forward replay solves. The torch implementation in
 :mod:`rtg.reverse.trajectory` stays the reference; ``tests/reverse`` checks the two agree.
 
-Derivatives: ∂Λ/∂p_k is the exact Hessian of Ψ; ∂Λ/∂p_{k-1} and ∂Λ/∂q are closed forms for the
-damping and the tracking force, plus the friction term's dependence on its lagged data (normal
-force, tangent, contact point, all functions of p_{k-1}), which is differentiated by central
-differences of the stencils (step 1e-6; agrees with autograd to ~1e-5 of the largest entry, the truncation error of the stiff
-stick zone of the mollifier; it slows the last SQP iterations, not what they converge to).
+Derivatives: ∂Λ/∂p_k is the exact Hessian of Ψ; ∂Λ/∂p_{k-1} is minus the damping's Hessian (a
+function of p_k − p_{k−1}), a closed form for the tracking force (as ∂Λ/∂q), and the friction
+term's dependence on its lagged data (normal force, tangent, contact point, all functions of
+p_{k-1}), differentiated by central differences of the stencils (step 1e-6; agrees with autograd
+to ~1e-5 of the largest entry, the truncation error of the stiff stick zone of the mollifier; it
+slows the last SQP iterations, not what they converge to).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 
 from rtg.sim.fast_push import compiled_model, energy_compiled, max_friction_stencils, tracking_force
 from rtg.sim.geometry import overlaps_compiled
+from rtg.sim.terms.body import damping_compiled
 from rtg.sim.terms.two_point import friction_compiled, lagged_friction_compiled
 
 __all__ = ["compiled_model", "stage_residuals", "trajectory_overlaps"]
@@ -61,11 +63,10 @@ def _stages(poses, q, disp, model, params, order, value, d_next, d_cur, d_q):
         if order < 2:
             continue
         d_next[e, k] = hess
-        for b in range(n):  # damping: ∇ = (kl Δx, kl Δy, kr sin Δθ) with Δ = p1 - p0
-            kl, kr = kd * mass[b] / dt**2, kd * moment[b] / dt**2
-            d_cur[e, k, 3 * b, 3 * b] -= kl
-            d_cur[e, k, 3 * b + 1, 3 * b + 1] -= kl
-            d_cur[e, k, 3 * b + 2, 3 * b + 2] -= kr * math.cos(p1[b, 2] - p0[b, 2])
+        damping_grad, damping_hess = np.zeros(3 * n), np.zeros((3 * n, 3 * n))
+        for b in range(n):  # damping is a function of p1 - p0: its Jacobian in p0 is minus its Hessian in p1
+            damping_compiled(p1, p0, b, mass[b], moment[b], dt, kd, damping_grad, damping_hess, 2)
+        d_cur[e, k] -= damping_hess
         gain, spin = kd * mass[0] / dt**2, kd * moment[0] / dt**2
         for a in range(2):  # ∇ -= force, force_a = gain (q_a + frac d_a - p0_a) unless saturated
             if not (saturated >> a) & 1:
