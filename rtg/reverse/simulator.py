@@ -3,7 +3,8 @@
 For each (state s_{t+1}, action a) it finds a trajectory p_0 … p_h that satisfies, sub-step by
 sub-step, the optimality conditions the forward simulator solves (:mod:`rtg.reverse.trajectory`),
 by batched SQP (:mod:`rtg.reverse.sqp`), and then replays the action forward from the optimised
-predecessor through the env's own dynamics: the returned transition (``prev_state`` →
+predecessor through the push's own dynamics (:class:`~rtg.reverse.PushModel`, an env's by
+:meth:`~rtg.reverse.PushModel.from_env`): the returned transition (``prev_state`` →
 ``replayed_state``) is a true transition of the environment whatever the optimiser did, and
 ``gap`` says how far the replay landed from the requested state.
 """
@@ -18,6 +19,7 @@ from tensordict import TensorDict
 from rtg.envs.dynamics import decode_discrete
 from rtg.envs.push_env import PushEnv
 from rtg.reverse.guesses import ChainShot, ChainShotOptions, InitialGuess, Priority, StraightPush
+from rtg.reverse.push_model import PushModel
 from rtg.reverse.sqp import SQP_STATUS, SQPOptions, StagedProblem, solve_sqp
 from rtg.reverse.trajectory import PushTrajectory
 from rtg.sim import pusher_start
@@ -51,10 +53,11 @@ def replay_gap(replayed: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 class ReverseSimulator:
-    """Reverse pushes of an env's task (quasi-static), batched over any number of candidates.
+    """Reverse pushes of a scene (quasi-static), batched over any number of candidates.
 
     Args:
-        env: the :class:`~rtg.envs.PushEnv` whose push dynamics are reversed and replayed.
+        env: the push to reverse and replay: a :class:`~rtg.reverse.PushModel` (the physics alone),
+            or an rtg :class:`~rtg.envs.PushEnv`, whose :meth:`PushModel.from_env` is taken.
         options: :class:`~rtg.reverse.sqp.SQPOptions` (iteration cap, tolerances, KKT method).
         objective_weight: weight of the paper's Eq. 6 term ``Σ_i x_0^i · d`` (bodies moved back
             along the push); with as many constraints as unknowns it only breaks ties in the merit.
@@ -80,24 +83,22 @@ class ReverseSimulator:
         ['constraint_violation', 'converged', 'gap', 'iterations']
     """
 
-    def __init__(self, env: PushEnv, options: SQPOptions | None = None, objective_weight: float | None = None,
-                 backend: str = "auto", settle: int = 6, chain: ChainShotOptions | None = None,
-                 guess: InitialGuess | None = None):
-        if not isinstance(env, PushEnv):
-            raise TypeError(f"env must be an rtg PushEnv, got {type(env).__name__}")
-        if env.sim.mode != "quasi_static":
-            raise ValueError("ReverseSimulator needs an env whose simulator is quasi_static")
-        self.env, self.sim = env, env.sim
+    def __init__(self, env: PushModel | PushEnv, options: SQPOptions | None = None,
+                 objective_weight: float | None = None, backend: str = "auto", settle: int = 6,
+                 chain: ChainShotOptions | None = None, guess: InitialGuess | None = None):
+        if not isinstance(env, PushModel | PushEnv):
+            raise TypeError(f"env must be a PushModel or an rtg PushEnv, got {type(env).__name__}")
+        self.push = env if isinstance(env, PushModel) else PushModel.from_env(env)
+        self.sim, self.substeps = self.push.sim, self.push.substeps
         self.options = options or SQPOptions()
-        hinged = bool(env.sim.scene.joint_bodies.numel())
+        hinged = bool(self.sim.scene.joint_bodies.numel())
         if objective_weight is None:
             objective_weight = 0.0 if hinged else 1e-3
         self.objective_weight = float(objective_weight)
-        self.substeps = env.dynamics.substeps
         self.backend = backend
         chain = chain or ChainShotOptions()
         if guess is None:
-            guess = ChainShot(env.sim, chain) if hinged and chain.iterations else StraightPush(env.sim, settle)
+            guess = ChainShot(self.sim, chain) if hinged and chain.iterations else StraightPush(self.sim, settle)
         self.guess = guess
 
     def reverse(self, state: torch.Tensor, action: torch.Tensor, diagnostics: bool = False,
@@ -126,16 +127,16 @@ class ReverseSimulator:
         """
         flat, lead = self._flat(state)
         action = torch.as_tensor(action)
-        if self.env.action_mode == "discrete":
+        if self.push.action_mode == "discrete":
             _broadcasts("action", action.shape, lead)
             action = action.expand(lead).reshape(-1)
             body, angle = decode_discrete(action, self.sim.num_bodies - 1)
             direction = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
-            problem = PushTrajectory(self.sim, flat, self.env.push_stride * direction, self.substeps, body=body,
+            problem = PushTrajectory(self.sim, flat, self.push.stride * direction, self.substeps, body=body,
                                      backend=self.backend)
 
             def replay(prev: torch.Tensor, rows: torch.Tensor) -> dict:
-                replayed, valid = self.env.dynamics.discrete(prev, body[rows], angle[rows])
+                replayed, valid = self.push.dynamics.discrete(prev, body[rows], angle[rows])
                 return {"prev_state": prev, "replayed_state": replayed, "push_valid": valid}
         else:
             _broadcasts("action", action.shape, (*lead, 4))
@@ -146,7 +147,7 @@ class ReverseSimulator:
                                                  backend=self.backend)
 
             def replay(prev: torch.Tensor, rows: torch.Tensor) -> dict:
-                replayed, valid = self.env.dynamics.continuous(prev, action[rows, :2], action[rows, 2:])
+                replayed, valid = self.push.dynamics.continuous(prev, action[rows, :2], action[rows, 2:])
                 return {"prev_state": prev, "replayed_state": replayed, "push_valid": valid}
         return self._result(self._solve(problem, flat, body, replay, diagnostics, priority), lead)
 
@@ -179,7 +180,7 @@ class ReverseSimulator:
             >>> out["action"].shape, out["action"].dtype
             (torch.Size([1, 4]), torch.float32)
         """
-        if self.env.action_mode != "continuous":
+        if self.push.action_mode != "continuous":
             raise ValueError("reverse_pushes needs a continuous-action env (action_mode='continuous'); "
                              "a discrete env reverses its own actions with reverse()")
         flat, lead = self._flat(state)
@@ -192,19 +193,19 @@ class ReverseSimulator:
             raise ValueError(f"body must hold integers in 1..{n - 1}, got {body.unique().tolist()}")
         body = body.expand(lead).reshape(-1)
         displacement = torch.as_tensor(displacement, dtype=torch.float64).expand(*lead, 2).reshape(-1, 2)
-        stride = self.env.push_stride
+        stride = self.push.stride
         if not torch.isfinite(displacement).all() or (displacement.abs() > stride).any() or (
                 displacement.norm(dim=-1) == 0).any():
-            raise ValueError(f"displacement must be nonzero with coordinates within ±{stride} (env.push_stride)")
+            raise ValueError(f"displacement must be nonzero with coordinates within ±{stride} (the push stride)")
         problem = PushTrajectory(self.sim, flat, displacement, self.substeps, body=body, backend=self.backend)
-        box = self.env.action_spec_unbatched.space
+        low, high = self.push.action_box
 
         def replay(prev: torch.Tensor, rows: torch.Tensor) -> dict:
             start = pusher_start(self.sim, prev, body[rows], problem.direction[rows])
-            action = torch.cat([start, displacement[rows]], -1).to(self.env.action_spec.dtype)
-            inside = ((action >= box.low) & (action <= box.high)).all(-1)
+            action = torch.cat([start, displacement[rows]], -1).to(self.push.action_dtype)
+            inside = ((action >= low) & (action <= high)).all(-1)
             stored = action.double()  # the stored action, exactly as env.step reads it
-            replayed, valid = self.env.dynamics.continuous(prev, stored[:, :2], stored[:, 2:])
+            replayed, valid = self.push.dynamics.continuous(prev, stored[:, :2], stored[:, 2:])
             return {"prev_state": prev, "replayed_state": replayed, "push_valid": valid & inside, "action": action}
 
         return self._result(self._solve(problem, flat, body, replay, diagnostics, priority), lead)
@@ -273,7 +274,7 @@ class ReverseSimulator:
 
     def _replay_score(self, replayed: dict, target: torch.Tensor) -> torch.Tensor:
         """The replay gap, ∞ where the push was invalid or its start is not an admissible state."""
-        usable = replayed["push_valid"] & self.env.task.admissible(replayed["prev_state"])
+        usable = replayed["push_valid"] & self.push.admissible(replayed["prev_state"])
         return torch.where(usable, replay_gap(replayed["replayed_state"], target), torch.inf)
 
     @staticmethod

@@ -6,10 +6,11 @@ from tensordict import TensorDict
 
 import rtg
 from rtg.envs import decode_discrete
-from rtg.reverse import STATUS, PushTrajectory, ReverseSimulator, SQPOptions
+from rtg.envs.dynamics import NativeDynamics
+from rtg.reverse import STATUS, PushModel, PushTrajectory, ReverseSimulator, SQPOptions
 from rtg.reverse.sqp import StagedProblem, solve_sqp
 from rtg.search import GAP_TOLERANCE
-from rtg.sim import pusher_start
+from rtg.sim import Simulator, pusher_start
 from rtg.sim.push import tracking_control
 from rtg.sim.placement import PARKED
 from tests.reverse.pushes import chain_pushes
@@ -329,3 +330,18 @@ def test_the_shooting_guess_of_a_push_in_free_space_is_the_forward_push():
         assert bool(plausible[0])
         misses[rounds] = float(problem.constraints(v, torch.arange(1)).abs().max())
     assert misses[8] <= 1e-5 < 1.0 < misses[1]  # 1e-5: the forward push's own Newton tolerance
+
+
+def test_a_push_model_built_from_the_physics_alone_reverses_as_the_env_does():
+    env = rtg.make_env("gathering", num_envs=1, seed=0)
+    model = PushModel(NativeDynamics(Simulator(env.task.scene), env.push_stride, env.dynamics.substeps),
+                      env.task.admissible)  # no env: a simulator, its push and what a state may be
+    goal = env.task.sample_goal_states(2, torch.Generator().manual_seed(3))
+    action = torch.tensor([4, 17])
+    from_env, from_model = ReverseSimulator(env).reverse(goal, action), ReverseSimulator(model).reverse(goal, action)
+    for key in ("prev_state", "replayed_state", "gap", "status", "converged"):
+        assert torch.equal(from_env[key], from_model[key]), key
+    with pytest.raises(ValueError, match="action_box"):
+        PushModel(model.dynamics, env.task.admissible, action_mode="continuous")
+    with pytest.raises(TypeError, match="PushModel or an rtg PushEnv"):
+        ReverseSimulator(env.sim)
