@@ -9,21 +9,20 @@ candidates × sub-steps, so the constraints are literally what forward replay so
 :mod:`rtg.reverse.trajectory` stays the reference; ``tests/reverse`` checks the two agree.
 
 Derivatives: ∂Λ/∂p_k is the exact Hessian of Ψ; ∂Λ/∂p_{k-1} is minus the damping's Hessian (a
-function of p_k − p_{k−1}), a closed form for the tracking force (as ∂Λ/∂q), and the friction
-term's dependence on its lagged data (normal force, tangent, contact point, all functions of
-p_{k-1}), differentiated by central differences of the stencils (step 1e-6; agrees with autograd
-to ~1e-5 of the largest entry, the truncation error of the stiff stick zone of the mollifier; it
-slows the last SQP iterations, not what they converge to).
+function of p_k − p_{k−1}), plus the tracking force's derivative (``tracking_force_jacobian``,
+which also gives ∂Λ/∂q) and the friction term's dependence on its lagged data (normal force,
+tangent, contact point, all functions of p_{k-1}), differentiated by central differences of the
+stencils (step 1e-6; agrees with autograd to ~1e-5 of the largest entry, the truncation error of
+the stiff stick zone of the mollifier; it slows the last SQP iterations, not what they converge to).
 """
 
 from __future__ import annotations
 
-import math
-
 import numba as nb
 import numpy as np
 
-from rtg.sim.fast_push import compiled_model, energy_compiled, max_friction_stencils, tracking_force
+from rtg.sim.fast_push import (compiled_model, energy_compiled, max_friction_stencils, tracking_force,
+                                tracking_force_jacobian)
 from rtg.sim.geometry import overlaps_compiled
 from rtg.sim.terms.body import damping_compiled
 from rtg.sim.terms.two_point import friction_compiled, lagged_friction_compiled
@@ -67,13 +66,7 @@ def _stages(poses, q, disp, model, params, order, value, d_next, d_cur, d_q):
         for b in range(n):  # damping is a function of p1 - p0: its Jacobian in p0 is minus its Hessian in p1
             damping_compiled(p1, p0, b, mass[b], moment[b], dt, kd, damping_grad, damping_hess, 2)
         d_cur[e, k] -= damping_hess
-        gain, spin = kd * mass[0] / dt**2, kd * moment[0] / dt**2
-        for a in range(2):  # ∇ -= force, force_a = gain (q_a + frac d_a - p0_a) unless saturated
-            if not (saturated >> a) & 1:
-                d_cur[e, k, a, a] += gain
-                d_q[e, k, a, a] -= gain
-        if not (saturated >> 2) & 1:  # torque = spin sin(-θ0)
-            d_cur[e, k, 2, 2] += spin * math.cos(p0[0, 2])
+        tracking_force_jacobian(p0, params, mass[0], moment[0], saturated, d_cur[e, k], d_q[e, k])
         if nfric == 0:  # a stencil appearing within the step has a vanishing normal force
             continue
         g6, h6 = np.empty(6), np.zeros((6, 6))

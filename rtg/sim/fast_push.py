@@ -37,7 +37,7 @@ from rtg.sim.terms.two_point import friction_compiled, hinge_compiled, lagged_fr
 
 __all__ = [
     "CompiledModel", "compiled_model", "drive_pusher_compiled", "energy_compiled", "max_friction_stencils",
-    "tracking_force",
+    "tracking_force", "tracking_force_jacobian",
 ]
 
 _JIT = dict(cache=True)
@@ -306,6 +306,21 @@ def tracking_force(p0, tx, ty, params, m0, i0, force):
         force[a] = bound * math.tanh(raw)
     return saturated
 
+
+
+@nb.njit(**_JIT)
+def tracking_force_jacobian(p0, params, m0, i0, saturated, d_pose, d_start):
+    """The derivative of ``−force`` (what Ψ's gradient holds on the pusher) of :func:`tracking_force`, added
+    into ``d_pose[:3, :3]`` (with respect to the pusher's pose ``p0[0]``) and ``d_start[:2, :2]`` (with
+    respect to the start of the target's path); zero in the components that ``saturated`` marks."""
+    dt, kd = params[0], params[1]
+    gain, spin = kd * m0 / dt**2, kd * i0 / dt**2
+    for a in range(2):  # force_a = gain (start_a + fraction · displacement_a − p0_a)
+        if not (saturated >> a) & 1:
+            d_pose[a, a] += gain
+            d_start[a, a] -= gain
+    if not (saturated >> 2) & 1:  # torque = spin sin(−θ0)
+        d_pose[2, 2] += spin * math.cos(p0[0, 2])
 
 @nb.njit(parallel=True, cache=True)
 def _drive_batch(state, start, disp, substeps, model, params, options, out, poses, iterations, converged, overlaps):
