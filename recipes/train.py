@@ -163,7 +163,7 @@ class Config:
     eval_episodes: int = 100
     eval_seed: int = 12_345
     hidden: str | None = None  # comma-separated layer widths; None: the preset's
-    network: str | None = None  # DQN / DDQN: "mlp" (the paper's) | "objects" (one head shared by all objects); None: the preset's
+    network: str | None = None  # "mlp" (the paper's) | "objects" (one head shared by all objects; TD3: the object actor and critic); None: the preset's
     layer_norm: bool = False  # DQN / DDQN: LayerNorm after every hidden layer (RLPD's critic; not in the paper)
     precision: str = "auto"  # DQN / DDQN: "auto" | "float32" | "bfloat16" (hidden layers in bf16, output layer f32)
     bc_weight: float = 0.0  # TD3: > 0 adds TD3+BC's cloning term on the offline rows (2.5 in Fujimoto & Gu; not in the paper)
@@ -237,10 +237,11 @@ def validate(cfg: Config) -> None:
     if cfg.algo == "td3" and not method.continuous:
         raise ValueError(f"--algo td3 runs --method {methods_where('continuous')}; "
                          f"{cfg.method!r} needs discrete pushes")
-    if (cfg.network != "mlp" or cfg.layer_norm or cfg.precision == "bfloat16") and (
-            cfg.algo == "td3" or not method.interacts):
-        raise ValueError("--network, --layer-norm and --precision bfloat16 shape the DQN / DDQN Q network; "
+    if (cfg.layer_norm or cfg.precision == "bfloat16") and (cfg.algo == "td3" or not method.interacts):
+        raise ValueError("--layer-norm and --precision bfloat16 shape the DQN / DDQN Q network; "
                          "not for --algo td3 or --method bc / cql")
+    if cfg.network != "mlp" and not method.interacts:
+        raise ValueError("--network shapes the DQN / DDQN Q network and TD3's actor and critic; not for --method bc / cql")
     if cfg.bc_weight and not (cfg.algo == "td3" and method.replay):
         raise ValueError(f"--bc-weight needs --algo td3 and a method with offline data ({methods_where('replay')})")
     if cfg.return_bound and not (cfg.value_transform == "log" and method.chains):
@@ -358,7 +359,7 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
 
     hidden = [int(h) for h in cfg.hidden.split(",")]
     if cfg.algo == "td3":
-        agent = make_td3(env, gamma, cfg.lr, num_cells=hidden, bc_weight=cfg.bc_weight)
+        agent = make_td3(env, gamma, cfg.lr, num_cells=hidden, bc_weight=cfg.bc_weight, architecture=cfg.network)
     elif cfg.method == "bc":
         agent = make_bc(env, cfg.lr, num_cells=hidden)
     elif cfg.method == "cql":

@@ -15,7 +15,7 @@ from torch.nn import functional as F
 
 from rtg.envs.dynamics import DIRECTIONS
 
-__all__ = ["BFloat16Hidden", "ObjectQNetwork"]
+__all__ = ["BFloat16Hidden", "ObjectActor", "ObjectCritic", "ObjectQNetwork"]
 
 
 class ObjectQNetwork(nn.Module):
@@ -102,3 +102,80 @@ class BFloat16Hidden(nn.Module):
         with torch.autocast(observation.device.type, dtype=torch.bfloat16):
             h = hidden(observation)
         return output(h.float())
+
+
+class ObjectActor(nn.Module):
+    """A TD3 actor for the continuous push that aims at objects: ``(..., 4 N)`` observations to
+    ``(..., 4)`` actions ``(x, y, Δx, Δy)`` in the action box.
+
+    Each object proposes, with weights shared by all objects (as :class:`ObjectQNetwork`), a start
+    within ``reach`` of its own centre and a displacement; a softmax over the objects' scores blends
+    the proposals. A flat MLP must learn where the objects are before its pushes touch anything
+    (a uniform continuous push moves an object on 11 % of Gathering's steps); this one starts near
+    an object from the first update.
+
+    Args:
+        num_objects: N.
+        workspace, stride: the action box: starts within ±workspace, displacements within ±stride.
+        reach: the farthest a proposed start lies from its object's centre.
+        width: hidden width.
+        features: observation features per object (x, y first).
+
+    Example:
+        >>> import torch
+        >>> actor = ObjectActor(num_objects=6, workspace=3.0, stride=2.0, width=32)
+        >>> action = actor(torch.randn(5, 24))
+        >>> action.shape, bool(action[:, 2:].abs().max() <= 2.0)
+        (torch.Size([5, 4]), True)
+    """
+
+    def __init__(self, num_objects: int, workspace: float, stride: float, reach: float = 1.5, width: int = 256,
+                 features: int = 4):
+        super().__init__()
+        if not (workspace > 0 and stride > 0 and reach > 0):
+            raise ValueError(f"workspace, stride and reach must be > 0, got {workspace}, {stride}, {reach}")
+        self.scene = ObjectQNetwork(num_objects, width, features)
+        self.scene.head[-1] = nn.Linear(width, 5)  # per object: score, start offset (2), displacement (2)
+        self.workspace, self.stride, self.reach = float(workspace), float(stride), float(reach)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        out = self.scene.head[-1](self.scene.hidden(observation))  # (..., N, 5)
+        weight = torch.softmax(out[..., 0], -1).unsqueeze(-1)
+        centre = observation.unflatten(-1, (self.scene.num_objects, self.scene.features))[..., :2]
+        start = (weight * (centre + self.reach * torch.tanh(out[..., 1:3]))).sum(-2)
+        displacement = self.stride * (weight * torch.tanh(out[..., 3:5])).sum(-2)
+        return torch.cat([start.clamp(-self.workspace, self.workspace), displacement], -1)
+
+
+class ObjectCritic(nn.Module):
+    """A TD3 critic for the continuous push that sees the push from each object: ``(observation (..., 4 N),
+    action (..., 4))`` to ``(..., 1)`` values.
+
+    Object i is encoded from its features, its slot and the push as it sees it (the start relative to
+    its centre, and the displacement), with weights shared by all objects; mean and max over the
+    objects feed an MLP. Whether a push touches an object, most of what its value depends on, is a
+    function of that relative start, which a flat MLP over absolute coordinates must learn per slot.
+
+    Example:
+        >>> import torch
+        >>> critic = ObjectCritic(num_objects=6, width=32)
+        >>> critic(torch.randn(5, 24), torch.randn(5, 4)).shape
+        torch.Size([5, 1])
+    """
+
+    def __init__(self, num_objects: int, width: int = 256, features: int = 4):
+        super().__init__()
+        if num_objects < 1 or width < 1 or features < 1:
+            raise ValueError(f"num_objects, width and features must be >= 1, got {num_objects}, {width}, {features}")
+        self.num_objects, self.features = num_objects, features
+        self.encoder = nn.Sequential(nn.Linear(features + num_objects + 4, width), nn.ReLU(),
+                                     nn.Linear(width, width), nn.ReLU())
+        self.head = nn.Sequential(nn.Linear(2 * width, width), nn.ReLU(), nn.Linear(width, 1))
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        objects = observation.unflatten(-1, (self.num_objects, self.features))
+        start, displacement = action[..., None, :2], action[..., None, 2:].expand(*objects.shape[:-1], 2)
+        slot = torch.eye(self.num_objects, dtype=objects.dtype, device=objects.device).expand(*objects.shape[:-1],
+                                                                                            self.num_objects)
+        h = self.encoder(torch.cat([objects, slot, start - objects[..., :2], displacement], -1))
+        return self.head(torch.cat([h.mean(-2), h.amax(-2)], -1))

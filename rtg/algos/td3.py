@@ -14,10 +14,13 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule, ValueOperator
 from torchrl.objectives import SoftUpdate, TD3Loss
 
+from rtg.algos.networks import ObjectActor, ObjectCritic
 from rtg.data.mixed import OFFLINE, SIDE_KEY
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["TD3Agent", "make_td3"]
+__all__ = ["TD3_ARCHITECTURES", "TD3Agent", "make_td3"]
+
+TD3_ARCHITECTURES = ("mlp", "objects")
 
 
 @dataclass
@@ -82,12 +85,16 @@ class TD3Agent:
 
 
 def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256), exploration_sigma: float = 0.1,
-             policy_noise: float = 0.2, noise_clip: float = 0.5, tau: float = 0.005, bc_weight: float = 0.0) -> TD3Agent:
+             policy_noise: float = 0.2, noise_clip: float = 0.5, tau: float = 0.005, bc_weight: float = 0.0,
+             architecture: str = "mlp") -> TD3Agent:
     """A TD3 agent for a continuous-action env; exploration adds Gaussian noise and stays in the action box.
 
     ``bc_weight`` > 0 adds TD3+BC's behaviour-cloning term (Fujimoto & Gu, 2021; α = 2.5 there) on the
     rows of a batch that came from the offline side (``batch["side"]``, :class:`rtg.data.MixedReplayBuffer`);
-    0 is plain TD3, the paper's.
+    0 is plain TD3, the paper's. ``architecture``: ``"mlp"`` (the paper's: MLPs of ``num_cells`` over the
+    flat observation and action) or ``"objects"`` (:class:`~rtg.algos.networks.ObjectActor` and
+    :class:`~rtg.algos.networks.ObjectCritic` of width ``num_cells[0]``: pushes proposed by, and valued
+    from, each object).
 
     Example:
         >>> import rtg
@@ -100,13 +107,22 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
         raise ValueError("TD3 needs a continuous-action env (action_mode='continuous')")
     if not bc_weight >= 0:
         raise ValueError(f"bc_weight must be >= 0, got {bc_weight!r}")
+    if architecture not in TD3_ARCHITECTURES:
+        raise ValueError(f"architecture must be one of {TD3_ARCHITECTURES}, got {architecture!r}")
     spec = env.action_spec_unbatched
     obs, act = env.task.observation_size, spec.shape[-1]
-    actor = TensorDictSequential(
-        TensorDictModule(MLP(in_features=obs, out_features=act, num_cells=list(num_cells)), ["observation"], ["param"]),
-        TanhModule(in_keys=["param"], out_keys=["action"], spec=spec))
-    qvalue = ValueOperator(MLP(in_features=obs + act, out_features=1, num_cells=list(num_cells)),
-                           in_keys=["observation", "action"])
+    if architecture == "objects":
+        n, width = env.task.num_objects, int(num_cells[0])
+        actor = TensorDictSequential(TensorDictModule(ObjectActor(n, env.workspace, env.push_stride, width=width),
+                                                      ["observation"], ["action"]))
+        qvalue = ValueOperator(ObjectCritic(n, width), in_keys=["observation", "action"])
+    else:
+        actor = TensorDictSequential(
+            TensorDictModule(MLP(in_features=obs, out_features=act, num_cells=list(num_cells)), ["observation"],
+                             ["param"]),
+            TanhModule(in_keys=["param"], out_keys=["action"], spec=spec))
+        qvalue = ValueOperator(MLP(in_features=obs + act, out_features=1, num_cells=list(num_cells)),
+                               in_keys=["observation", "action"])
     loss = TD3Loss(actor, qvalue, action_spec=spec, num_qvalue_nets=2, policy_noise=policy_noise,
                    noise_clip=noise_clip, loss_function="l2", delay_actor=True, delay_qvalue=True)
     loss.make_value_estimator(gamma=gamma)

@@ -76,3 +76,37 @@ def test_bfloat16_hidden_layers_track_float32_and_keep_float32_values(architectu
     assert all(p.grad is not None and p.grad.dtype == torch.float32 for p in mixed.qnet.parameters())
     with pytest.raises(ValueError, match="precision"):
         make_dqn(env, 0.8, precision="float16")
+
+
+def test_object_actor_stays_in_the_action_box_and_aims_at_its_objects():
+    from rtg.algos.networks import ObjectActor
+
+    torch.manual_seed(0)
+    actor = ObjectActor(num_objects=6, workspace=3.0, stride=2.0, reach=1.5, width=16)
+    far = torch.randn(64, 24) * 10  # objects anywhere, even outside the workspace
+    action = actor(far)
+    assert action[:, :2].abs().max() <= 3.0 and action[:, 2:].abs().max() <= 2.0
+    alone = ObjectActor(num_objects=1, workspace=3.0, stride=2.0, reach=1.5, width=16)
+    obs = torch.cat([torch.rand(64, 2) * 2 - 1, torch.zeros(64, 2)], -1)  # one object well inside
+    start = alone(obs)[:, :2]
+    assert ((start - obs[:, :2]).abs() <= 1.5).all()  # within reach of the object, per coordinate
+
+
+def test_object_td3_updates_its_actor_and_critic_and_fits_a_batch():
+    from rtg.algos import make_td3
+
+    env = rtg.make_env("gathering", num_envs=64, seed=0, action_mode="continuous")
+    torch.manual_seed(0)
+    agent = make_td3(env, 0.8, 1e-3, num_cells=(32,), architecture="objects")
+    with torch.no_grad():
+        td = agent.policy(env.reset())
+    batch = env.step(td).select("observation", "action", ("next", "observation"), ("next", "reward"),
+                                ("next", "done"), ("next", "terminated"))
+    before = {k: v.clone() for k, v in agent.loss.state_dict().items()}
+    losses = [agent.update(batch.clone()) for _ in range(50)]
+    after = agent.loss.state_dict()
+    changed = {k.split(".")[0] for k in before if not torch.equal(before[k], after[k])}
+    assert {"actor_network_params", "qvalue_network_params"} <= changed
+    assert losses[-1] < losses[0]
+    with pytest.raises(ValueError, match="architecture"):
+        make_td3(env, 0.8, architecture="transformer")

@@ -201,6 +201,8 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
         assert rows[-1]["grad_steps"] == (400 - 200) // 4 + 2  # every 4 interactions after learning_starts
         assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)
         assert (run / "metrics.csv").read_text().count("\n") == 3
+    objects = _run(recipe, tmp_path / "objects", "rtg", 400, tmp_path / "data-continuous", algo="td3", network="objects")
+    assert json.loads((objects / "run.json").read_text())["config"]["network"] == "objects"
     # sim-to-sim: the same RTG data, the agent interacting with and evaluated in the Box2D twin
     twin = _run(recipe, tmp_path / "full", "rtg", 400, tmp_path / "data", simulator="box2d", tag="t1")
     assert twin.parent.name == "rtg-ddqn-box2d-t1"
