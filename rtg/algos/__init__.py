@@ -5,15 +5,16 @@ from rtg.algos.baselines import home_directions, iher_rewards, push_home, random
 from rtg.algos.curricula import StartCurriculum, backplay_stages, rcg_stages
 from rtg.algos.dqn import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, PRECISIONS, RETURN_BOUND_KEY, TABLE2_GAMMA,
                            VALUE_TRANSFORMS, DQNAgent, LogValueDQNLoss, evaluate, make_dqn, q_network)
-from rtg.algos.networks import BFloat16Hidden, ObjectQNetwork
+from rtg.algos.networks import BFloat16Hidden, ObjectActor, ObjectCritic, ObjectQNetwork
 from rtg.algos.offline import BCAgent, demonstrations, make_bc, make_cql
-from rtg.algos.td3 import TD3Agent, make_td3
+from rtg.algos.td3 import TD3_ARCHITECTURES, TD3Agent, make_td3
 
 __all__ = [
-    "ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_BOUND_KEY", "TABLE2_GAMMA", "VALUE_TRANSFORMS",
+    "ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_BOUND_KEY", "TABLE2_GAMMA", "TD3_ARCHITECTURES",
+    "VALUE_TRANSFORMS",
     "BCAgent",
     "BFloat16Hidden", "DQNAgent",
-    "LogValueDQNLoss", "ObjectQNetwork", "StartCurriculum", "TD3Agent", "backplay_stages", "demonstrations",
+    "LogValueDQNLoss", "ObjectActor", "ObjectCritic", "ObjectQNetwork", "StartCurriculum", "TD3Agent", "backplay_stages", "demonstrations",
     "evaluate", "home_directions", "iher_rewards", "make_bc", "make_cql", "make_dqn", "make_td3", "push_home",
     "q_network", "random_transitions", "rcg_stages", "scripted_transitions",
 ]
