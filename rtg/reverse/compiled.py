@@ -62,10 +62,9 @@ def _stages(poses, q, disp, model, params, order, value, d_next, d_cur, d_q):
         if order < 2:
             continue
         d_next[e, k] = hess
-        damping_grad, damping_hess = np.zeros(3 * n), np.zeros((3 * n, 3 * n))
-        for b in range(n):  # damping is a function of p1 - p0: its Jacobian in p0 is minus its Hessian in p1
-            damping_compiled(p1, p0, b, mass[b], moment[b], dt, kd, damping_grad, damping_hess, 2)
-        d_cur[e, k] -= damping_hess
+        unused = np.zeros(3 * n)  # (the damping's gradient)
+        for b in range(n):  # a function of p1 - p0: its Jacobian in p0 is its Hessian in p1 with -k_D
+            damping_compiled(p1, p0, b, mass[b], moment[b], dt, -kd, unused, d_cur[e, k], 2)
         tracking_force_jacobian(p0, params, mass[0], moment[0], saturated, d_cur[e, k], d_q[e, k])
         if nfric == 0:  # a stencil appearing within the step has a vanishing normal force
             continue
