@@ -25,6 +25,8 @@ class ObjectQNetwork(nn.Module):
         num_objects: N.
         width: hidden width of the per-object encoder and head.
         features: observation features per object.
+        outputs: values per object (the 8 push directions; the TD3 networks below use the same body
+            with other outputs).
 
     Example:
         >>> import torch
@@ -33,15 +35,16 @@ class ObjectQNetwork(nn.Module):
         torch.Size([5, 48])
     """
 
-    def __init__(self, num_objects: int, width: int = 256, features: int = 4):
+    def __init__(self, num_objects: int, width: int = 256, features: int = 4, outputs: int = DIRECTIONS):
         super().__init__()
-        if num_objects < 1 or width < 1 or features < 1:
-            raise ValueError(f"num_objects, width and features must be >= 1, got {num_objects}, {width}, {features}")
+        if min(num_objects, width, features, outputs) < 1:
+            raise ValueError(f"num_objects, width, features and outputs must be >= 1, got {num_objects}, {width}, "
+                             f"{features}, {outputs}")
         self.num_objects, self.features = num_objects, features
         self.encoder = nn.Sequential(nn.Linear(features + num_objects, width), nn.ReLU(),
                                      nn.Linear(width, width), nn.ReLU())
         self.head = nn.Sequential(nn.Linear(3 * width, width), nn.ReLU(), nn.Linear(width, width), nn.ReLU(),
-                                  nn.Linear(width, DIRECTIONS))
+                                  nn.Linear(width, outputs))
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         return self.output(self.hidden(observation))
@@ -134,12 +137,11 @@ class ObjectActor(nn.Module):
         super().__init__()
         if not (workspace > 0 and stride > 0 and reach > 0):
             raise ValueError(f"workspace, stride and reach must be > 0, got {workspace}, {stride}, {reach}")
-        self.scene = ObjectQNetwork(num_objects, width, features)
-        self.scene.head[-1] = nn.Linear(width, 5)  # per object: score, start offset (2), displacement (2)
+        self.scene = ObjectQNetwork(num_objects, width, features, outputs=5)  # score, start offset, displacement
         self.workspace, self.stride, self.reach = float(workspace), float(stride), float(reach)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        out = self.scene.head[-1](self.scene.hidden(observation))  # (..., N, 5)
+        out = self.scene.output(self.scene.hidden(observation)).unflatten(-1, (self.scene.num_objects, 5))
         weight = torch.softmax(out[..., 0], -1).unsqueeze(-1)
         centre = observation.unflatten(-1, (self.scene.num_objects, self.scene.features))[..., :2]
         start = (weight * (centre + self.reach * torch.tanh(out[..., 1:3]))).sum(-2)
@@ -151,10 +153,11 @@ class ObjectCritic(nn.Module):
     """A TD3 critic for the continuous push that sees the push from each object: ``(observation (..., 4 N),
     action (..., 4))`` to ``(..., 1)`` values.
 
-    Object i is encoded from its features, its slot and the push as it sees it (the start relative to
-    its centre, and the displacement), with weights shared by all objects; mean and max over the
-    objects feed an MLP. Whether a push touches an object, most of what its value depends on, is a
-    function of that relative start, which a flat MLP over absolute coordinates must learn per slot.
+    Object i's features are extended by the push as it sees it (the start relative to its centre, and
+    the displacement) and go through the :class:`ObjectQNetwork` body, weights shared by all objects;
+    the value is the mean of one output per object. Whether a push touches an object, most of what its
+    value depends on, is a function of that relative start, which a flat MLP over absolute coordinates
+    must learn per slot.
 
     Example:
         >>> import torch
@@ -165,17 +168,11 @@ class ObjectCritic(nn.Module):
 
     def __init__(self, num_objects: int, width: int = 256, features: int = 4):
         super().__init__()
-        if num_objects < 1 or width < 1 or features < 1:
-            raise ValueError(f"num_objects, width and features must be >= 1, got {num_objects}, {width}, {features}")
-        self.num_objects, self.features = num_objects, features
-        self.encoder = nn.Sequential(nn.Linear(features + num_objects + 4, width), nn.ReLU(),
-                                     nn.Linear(width, width), nn.ReLU())
-        self.head = nn.Sequential(nn.Linear(2 * width, width), nn.ReLU(), nn.Linear(width, 1))
+        self.features = features
+        self.scene = ObjectQNetwork(num_objects, width, features + 4, outputs=1)
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        objects = observation.unflatten(-1, (self.num_objects, self.features))
+        objects = observation.unflatten(-1, (self.scene.num_objects, self.features))
         start, displacement = action[..., None, :2], action[..., None, 2:].expand(*objects.shape[:-1], 2)
-        slot = torch.eye(self.num_objects, dtype=objects.dtype, device=objects.device).expand(*objects.shape[:-1],
-                                                                                            self.num_objects)
-        h = self.encoder(torch.cat([objects, slot, start - objects[..., :2], displacement], -1))
-        return self.head(torch.cat([h.mean(-2), h.amax(-2)], -1))
+        seen = torch.cat([objects, start - objects[..., :2], displacement], -1).flatten(-2)
+        return self.scene.output(self.scene.hidden(seen)).mean(-1, keepdim=True)
