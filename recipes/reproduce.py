@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
 from plot import METRICS, SUMMARY_COLUMNS, budget, draw, label, read_log, read_runs, summary_rows  # noqa: E402
-from train import METHOD, PRESETS, Config, differing_options, run_name, validate  # noqa: E402
+from train import METHOD, PAPER_LEARNER, PRESETS, Config, differing_options, run_name, validate  # noqa: E402
 
 from rtg.search import read_metadata  # noqa: E402
 from rtg.search.dataset import is_complete  # noqa: E402
@@ -222,6 +222,19 @@ def seconds_per_interaction(run: Run, out: Path) -> float | None:
     return statistics.median(measured) if measured else None
 
 
+def learner_label(folder: Path, preset: str) -> str:
+    """The learner a run in ``folder`` trained with, by name: the preset whose options its ``run.json`` holds,
+    ``"paper"`` for the Table 2 MLP that BC, CQL and TD3 take under every preset, else ``preset``."""
+    info = folder / "run.json"
+    if not info.exists():
+        return preset
+    config = json.loads(info.read_text())["config"]
+    for name, options in ((preset, PRESETS[preset].get(config["algo"])), ("paper", PAPER_LEARNER)):
+        if options and all(str(config.get(k)) == str(v) for k, v in options.items()):
+            return name
+    return preset
+
+
 def plan(runs: list[Run], states: dict, out: Path, jobs: int, interactions: int | None) -> str:
     """What the pending runs cost, from the rates measured on disk (``seconds_per_interaction``)."""
     left = [(r, r.config(out, interactions).interactions - states[r][1]) for r in runs
@@ -241,7 +254,8 @@ def table(out: Path, runs: list[Run], budgets: dict[str, int]) -> str:
     cells: dict[tuple[str, str], dict[str, list]] = {}
     for run in runs:
         last = last_row(run.folder(out))
-        cell = cells.setdefault((f"{label(run.name)} ({run.learner})", run.task), {"final": [], "short": []})
+        shown = f"{label(run.name)} ({learner_label(run.folder(out), run.learner)})"
+        cell = cells.setdefault((shown, run.task), {"final": [], "short": []})
         if last and budget(last) >= budgets[run.task]:
             cell["final"].append(last["success_rate"])
         elif last:
@@ -273,8 +287,9 @@ def write_results(out: Path, interactions: int | None) -> None:
         panels[task], rows = {}, []
         for learner in (learner for learner in PRESETS if (out / learner / task).is_dir()):
             found, folders = read_runs(out / learner / task)
-            panels[task] |= {f"{name} ({learner})": seeds for name, seeds in found.items() if name in core}
-            rows += [[learner, *row] for row in summary_rows(found, folders)]
+            panels[task] |= {f"{name} ({learner_label(folders[name, min(seeds)], learner)})": seeds
+                             for name, seeds in found.items() if name in core}
+            rows += [[learner_label(folders[row[0], row[1]], learner), *row] for row in summary_rows(found, folders)]
         if rows:
             (out / task).mkdir(parents=True, exist_ok=True)
             write_summary(out / task / "summary.csv", rows)
@@ -317,10 +332,11 @@ def write_study(out: Path, name: str, runs: list[Run]) -> None:
     for run in runs:
         rows = read_log(run.folder(out) / "metrics.jsonl")
         if rows:
-            panels.setdefault(run.task, {}).setdefault(f"{label(run.name)} ({run.learner})", {})[run.seed] = rows
+            folder, learner = run.folder(out), learner_label(run.folder(out), run.learner)
+            panels.setdefault(run.task, {}).setdefault(f"{label(run.name)} ({learner})", {})[run.seed] = rows
             tables.setdefault(run.task, []).extend(
-                [run.learner, *row] for row in summary_rows({label(run.name): {run.seed: rows}},
-                                                            {(label(run.name), run.seed): run.folder(out)}))
+                [learner, *row] for row in summary_rows({label(run.name): {run.seed: rows}},
+                                                         {(label(run.name), run.seed): folder}))
     draw(panels, "success_rate", out / "figures" / f"{name}.png")
     for task, rows in tables.items():
         write_summary(out / task / f"{name}.csv", rows)

@@ -27,9 +27,10 @@ def test_reproduce_runs_once_skips_finished_runs_and_reports_conflicts(tmp_path)
         rows = (folder / "metrics.jsonl").read_text().splitlines()
         assert json.loads(rows[-1])["budget"] >= 1200  # (the budget advances by num_envs)
     summary = (tmp_path / "results" / "summary.md").read_text()
-    assert "| bc (best) | " in summary and "| cql (best) | " in summary and summary.count("% (1) |") == 2
+    # (BC and CQL train the paper's MLP under every preset: named by the learner they trained, not their folder)
+    assert "| bc (paper) | " in summary and "| cql (paper) | " in summary and summary.count("% (1) |") == 2
     rows = list(csv.DictReader((tmp_path / "results" / "gathering" / "summary.csv").open()))
-    assert sorted((r["learner"], r["method"], r["seed"]) for r in rows) == [("best", "bc", "0"), ("best", "cql", "0")]
+    assert sorted((r["learner"], r["method"], r["seed"]) for r in rows) == [("paper", "bc", "0"), ("paper", "cql", "0")]
     assert all((tmp_path / "results" / "figures" / f"{m}.png").exists()
                for m in ("success_rate", "episode_length", "return"))
 
@@ -38,7 +39,7 @@ def test_reproduce_runs_once_skips_finished_runs_and_reports_conflicts(tmp_path)
     assert again.stdout.count(": finished") == 2, again.stdout
     assert _reproduce(tmp_path, "--methods", "bc").returncode == 0
     assert stamp == {name: (folder / "metrics.jsonl").stat().st_mtime_ns for name, folder in runs.items()}
-    assert "| cql (best) | " in (tmp_path / "results" / "summary.md").read_text()  # all runs on disk, not the call's
+    assert "| cql (paper) | " in (tmp_path / "results" / "summary.md").read_text()  # all runs on disk, not the call's
 
     saved = json.loads((runs["bc"] / "run.json").read_text())
     saved["config"]["lr"] = 1e-3  # now the folder holds a run with other options
