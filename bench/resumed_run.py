@@ -12,6 +12,7 @@ setting per call: compare settings in calls side by side on an otherwise idle ma
 
 Usage:
     OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1 python bench/resumed_run.py results/best/sorting/rtg-ddqn/seed1
+    python bench/resumed_run.py results/best/sorting/rtg-ddqn/seed1 --overlap
 
 Writes bench/results/resumed_run.json next to this file (a row per run and thread setting).
 """
@@ -36,15 +37,16 @@ from train_loop import recipe_module  # bench/train_loop.py, beside this file
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def continue_run(run: Path, interactions: int) -> dict:
-    """Train a copy of ``run`` ``interactions`` beyond its checkpoint; the seconds of each phase over them."""
+def continue_run(run: Path, interactions: int, overlap: bool = False) -> dict:
+    """Train a copy of ``run`` ``interactions`` beyond its checkpoint (``overlap``: with ``--overlap``); the
+    seconds of each phase over them."""
     recipe = recipe_module()
     saved = json.loads((run / "run.json").read_text())
     ckpt = torch.load(run / "checkpoint.pt", mmap=True, weights_only=False)
     start = ckpt["budget"]
     scratch = Path(tempfile.mkdtemp(prefix="resumed_run_"))
     config = saved["config"] | {"out": str(scratch), "interactions": start + interactions, "wandb": False,
-                                "stop_after": 0}
+                                "stop_after": 0, "overlap": overlap}
     if config.get("dataset") and not Path(config["dataset"]).is_absolute():
         config["dataset"] = str(ROOT / config["dataset"])
     cfg = recipe.Config(**config)
@@ -61,7 +63,7 @@ def continue_run(run: Path, interactions: int) -> dict:
     seconds = {p: last[f"time_{p}_s"] - ckpt["timing"].get(p, 0.0) for p in recipe.PHASES}
     return {"run": str(run), "from_budget": start, "timed_interactions": last["budget"] - start,
             "grad_steps_timed": last["grad_steps"] - ckpt["grad_steps"], "wall_s": wall, "seconds": seconds,
-            "eval_interval": cfg.eval_interval}
+            "eval_interval": cfg.eval_interval, "overlap": overlap}
 
 
 def main() -> None:
@@ -69,6 +71,7 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", type=Path, help="run folders holding run.json and checkpoint.pt")
     parser.add_argument("--interactions", type=int, default=10_000, help="interactions timed beyond each checkpoint")
     parser.add_argument("--budget", type=int, default=350_000, help="the run the costs are projected to")
+    parser.add_argument("--overlap", action="store_true", help="continue with recipes/train.py --overlap")
     args = parser.parse_args()
     if args.interactions < 1 or args.budget < 1:
         parser.error("--interactions and --budget must be >= 1")
@@ -76,23 +79,24 @@ def main() -> None:
     if missing:
         parser.error(f"no run.json and checkpoint.pt in {missing}")
     threads = {"torch_threads": torch.get_num_threads(), "numba_threads": numba.get_num_threads()}
-    rows = [continue_run(run, args.interactions) | threads for run in args.runs]
+    rows = [continue_run(run, args.interactions, args.overlap) | threads for run in args.runs]
     phases = list(rows[0]["seconds"])
-    print(f"{'run':>44} {'thr':>3} " + " ".join(f"{p:>8}" for p in phases) + f" {'ms/int':>7} {'min/run':>7}")
+    print(f"{'run':>44} {'thr':>3} {'overlap':>7} " + " ".join(f"{p:>8}" for p in phases) + f" {'ms/int':>7} {'min/run':>7}")
     once = ("eval", "checkpoint")  # (once per evaluation interval, not per interaction)
     for row in rows:
         per = {p: 1e3 * s / (row["eval_interval"] if p in once else row["timed_interactions"])
                for p, s in row["seconds"].items()}
         row["ms_per_interaction"] = per
         row["projected_min"] = sum(per.values()) * args.budget / 1e3 / 60
-        print(f"{row['run'][-44:]:>44} {row['torch_threads']:>3} " + " ".join(f"{per[p]:>8.3f}" for p in phases)
+        print(f"{row['run'][-44:]:>44} {row['torch_threads']:>3} {str(row['overlap']):>7} " + " ".join(f"{per[p]:>8.3f}" for p in phases)
               + f" {sum(per.values()):>7.2f} {row['projected_min']:>7.1f}")
     print(f"(ms per interaction over {args.interactions:,} interactions beyond each checkpoint, evaluation and "
           f"checkpoint per interaction of their interval; minutes per {args.budget:,}-interaction run at that rate)")
     out = Path(__file__).parent / "results" / "resumed_run.json"
     kept = json.loads(out.read_text())["rows"] if out.exists() else []
-    fresh = {(r["run"], r["torch_threads"], r["numba_threads"]) for r in rows}
-    kept = [r for r in kept if (r["run"], r["torch_threads"], r["numba_threads"]) not in fresh]
+    setting = lambda r: (r["run"], r["torch_threads"], r["numba_threads"], r.get("overlap", False))  # noqa: E731
+    fresh = {setting(r) for r in rows}
+    kept = [r for r in kept if setting(r) not in fresh]
     out.write_text(json.dumps({"command": "python bench/resumed_run.py " + " ".join(sys.argv[1:]),
                                "machine": machine_info(), "budget": args.budget, "rows": kept + rows}, indent=1) + "\n")
     print(f"wrote {out}")

@@ -11,7 +11,7 @@ throughput measured here on the network's own layer shapes.
 
 Usage:
     python bench/train_loop.py [--interactions 6000] [--learners objects-log mlp-none]
-    python bench/train_loop.py --learners objects-log objects-log:num_envs=8,hidden=128
+    python bench/train_loop.py --learners objects-log objects-log:num_envs=8,hidden=128 objects-log:overlap=1
 
 A learner is a name of ``LEARNERS``, optionally followed by ``:option=value,...`` overrides of the
 recipe's options (``recipes/train.py --help``), so settings are compared side by side in one run.
@@ -80,7 +80,9 @@ def learner_options(spec: str, config_type) -> dict:
             raise ValueError(f"{key!r} in {spec!r} is not a recipe option; options: {sorted(fields)}")
         kind = fields[key] if isinstance(fields[key], type) else eval(fields[key])  # noqa: S307 (field annotations)
         kind = next(k for k in typing.get_args(kind) if k is not type(None)) if typing.get_args(kind) else kind
-        options[key] = value if kind is str else kind(value)
+        if kind is bool and value not in ("0", "1", "false", "true"):
+            raise ValueError(f"{key} in {spec!r} is a flag: 0 / 1 or false / true, got {value!r}")
+        options[key] = value if kind is str else value in ("1", "true") if kind is bool else kind(value)
     return options
 
 

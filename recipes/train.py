@@ -32,20 +32,26 @@ native bf16 units (:func:`rtg.machine.choose_precision`); the log says which and
 results support (log Q with the object network of width 32, ``results/README.md``), or ``paper``,
 Table 2's (the MLP [512, 512, 128] and the TD loss); ``--value-transform``, ``--network`` and
 ``--hidden`` override it one by one. Every other default is the paper's value where it gives one.
+``--overlap`` steps the envs on a thread of their own while the learner takes its gradient steps
+(two cores at work instead of one after the other; those steps then sample the replay without the
+env step in flight, :func:`env_thread`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import io
 import json
 import time
 import typing
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import torch
 from tensordict import TensorDict
 from tqdm import tqdm
@@ -170,6 +176,7 @@ class Config:
     out: str = "results"
     tag: str = ""  # appended to the run's folder name (letters, digits, '.', '_', '-')
     stop_after: int = 0  # >0: stop at the first checkpoint past this many interactions (rerun to resume)
+    overlap: bool = False  # step the envs on a second core during the gradient steps (which then lag one env step)
     wandb: bool = False
 
     def __post_init__(self):
@@ -227,6 +234,8 @@ def validate(cfg: Config) -> None:
     if not (cfg.domain_randomization is None or cfg.domain_randomization >= 0.0):
         raise ValueError("--domain-randomization must be >= 0 (left out: App. D's value of the task), "
                          f"got {cfg.domain_randomization!r}")
+    if cfg.overlap and not METHOD[cfg.method].interacts:
+        raise ValueError(f"--overlap steps the envs beside the gradient steps; --method {cfg.method} steps none")
     if not all(c.isalnum() or c in "._-" for c in cfg.tag):
         raise ValueError(f"--tag may hold only letters, digits, '.', '_' and '-' (it names the run's folder), "
                          f"got {cfg.tag!r}")
@@ -403,69 +412,107 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
     bar = tqdm(total=cfg.interactions, initial=budget, unit="it", dynamic_ncols=True, mininterval=2.0)
     losses: list[float] = []
     lap = Laps(timing)
-    while budget < cfg.interactions:
-        lap.start()
-        if method.interacts:
-            with torch.no_grad():
-                td = agent.policy(td)
-            lap("policy")
-            out, td = env.step_and_maybe_reset(td)
-            lap("env")
-            if cfg.method == "iher":  # (the implicit-HER reward, of the next state)
-                out = iher_rewards(env, out.select(*REPLAY_KEYS, ("next", "state")))
-            stored = out.select(*REPLAY_KEYS)
-            if cfg.return_bound:  # (no return known for the agent's own rows)
-                stored[RETURN_BOUND_KEY] = torch.zeros(cfg.num_envs)
-            rb.extend(stored)
-            agent.exploration.step(cfg.num_envs)
-            lap("extend")
-            interactions += cfg.num_envs
-            if curriculum is not None:
-                curriculum.record(out["next", "done"][:, 0], out["next", "reward"][:, 0] > 0)
-        budget += cfg.num_envs
-        bar.update(cfg.num_envs)
-        if budget < cfg.learning_starts:
-            continue
-        owed += cfg.num_envs / cfg.train_frequency
-        lap.start()
-        while owed >= 1:
-            owed -= 1
-            batch = rb.sample()
-            lap("sample")
-            losses.append(agent.update(batch))
-            lap("grad")
-            if "td_error" in batch.keys():  # (BC writes none: its sampling stays uniform)
-                rb.update_tensordict_priority(batch)
-            lap("priority")
-            grad_steps += 1
-        if budget >= next_eval or budget >= cfg.interactions:
-            next_eval += cfg.eval_interval
-            scores = evaluate(eval_env, agent.greedy, eval_states)
-            lap("eval")
-            row = {"budget": budget, "interactions": interactions, "grad_steps": grad_steps, **scores,
-                   "loss": sum(losses) / max(len(losses), 1), **{f"time_{k}_s": v for k, v in timing.items()}}
-            if curriculum is not None:
-                row["curriculum_stage"] = curriculum.stage
-            losses.clear()
-            logger.write(row)
-            if wandb_run is not None:
-                wandb_run.log(row, step=budget)
-            bar.set_postfix(success=f"{row['success_rate']:.2f}", loss=f"{row['loss']:.2e}")
-            torch.save({"config": dataclasses.asdict(cfg), "dataset": dataset_id, "agent": agent.state_dict(),
-                        "online": rb.online.state_dict(),
-                        "offline": rb.offline.state_dict() if offline_fraction else None,
-                        "env_rng": env.rng.get_state(), "torch_rng": torch.get_rng_state(), "td": td.clone(),
-                        "budget": budget, "interactions": interactions, "grad_steps": grad_steps, "owed": owed,
-                        "next_eval": next_eval, "timing": timing, "precision": precision,
-                        "curriculum": curriculum.state_dict() if curriculum is not None else None},
-                       ckpt_path.with_suffix(".tmp"))
-            ckpt_path.with_suffix(".tmp").replace(ckpt_path)
-            lap("checkpoint")
-            if cfg.stop_after and budget >= cfg.stop_after:
-                break
+
+    def store(out: TensorDict) -> int:
+        """Add one env step's transitions to the online replay (and to the curriculum's record); how many."""
+        if cfg.method == "iher":  # (the implicit-HER reward, of the next state)
+            out = iher_rewards(env, out.select(*REPLAY_KEYS, ("next", "state")))
+        stored = out.select(*REPLAY_KEYS)
+        if cfg.return_bound:  # (no return known for the agent's own rows)
+            stored[RETURN_BOUND_KEY] = torch.zeros(cfg.num_envs)
+        rb.extend(stored)
+        agent.exploration.step(cfg.num_envs)
+        if curriculum is not None:
+            curriculum.record(out["next", "done"][:, 0], out["next", "reward"][:, 0] > 0)
+        return cfg.num_envs
+
+    with env_thread(cfg.overlap) as stepper:
+        while budget < cfg.interactions:
+            lap.start()
+            stepping = None
+            if method.interacts:
+                with torch.no_grad():
+                    td = agent.policy(td)
+                lap("policy")
+                if stepper is not None:
+                    stepping = stepper.submit(env.step_and_maybe_reset, td)
+                else:
+                    out, td = env.step_and_maybe_reset(td)
+                    lap("env")
+                    interactions += store(out)
+                    lap("extend")
+            budget += cfg.num_envs
+            bar.update(cfg.num_envs)
+            if budget >= cfg.learning_starts:
+                owed += cfg.num_envs / cfg.train_frequency
+                lap.start()
+                while owed >= 1:
+                    owed -= 1
+                    batch = rb.sample()
+                    lap("sample")
+                    losses.append(agent.update(batch))
+                    lap("grad")
+                    if "td_error" in batch.keys():  # (BC writes none: its sampling stays uniform)
+                        rb.update_tensordict_priority(batch)
+                    lap("priority")
+                    grad_steps += 1
+            if stepping is not None:
+                lap.start()
+                out, td = stepping.result()
+                lap("env")  # (the wait for the env thread: what it costs beyond the gradient steps)
+                interactions += store(out)
+                lap("extend")
+            if budget < cfg.learning_starts:
+                continue
+            if budget >= next_eval or budget >= cfg.interactions:
+                next_eval += cfg.eval_interval
+                scores = evaluate(eval_env, agent.greedy, eval_states)
+                lap("eval")
+                row = {"budget": budget, "interactions": interactions, "grad_steps": grad_steps, **scores,
+                       "loss": sum(losses) / max(len(losses), 1), **{f"time_{k}_s": v for k, v in timing.items()}}
+                if curriculum is not None:
+                    row["curriculum_stage"] = curriculum.stage
+                losses.clear()
+                logger.write(row)
+                if wandb_run is not None:
+                    wandb_run.log(row, step=budget)
+                bar.set_postfix(success=f"{row['success_rate']:.2f}", loss=f"{row['loss']:.2e}")
+                torch.save({"config": dataclasses.asdict(cfg), "dataset": dataset_id, "agent": agent.state_dict(),
+                            "online": rb.online.state_dict(),
+                            "offline": rb.offline.state_dict() if offline_fraction else None,
+                            "env_rng": env.rng.get_state(), "torch_rng": torch.get_rng_state(), "td": td.clone(),
+                            "budget": budget, "interactions": interactions, "grad_steps": grad_steps, "owed": owed,
+                            "next_eval": next_eval, "timing": timing, "precision": precision,
+                            "curriculum": curriculum.state_dict() if curriculum is not None else None},
+                           ckpt_path.with_suffix(".tmp"))
+                ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+                lap("checkpoint")
+                if cfg.stop_after and budget >= cfg.stop_after:
+                    break
     bar.close()
     if wandb_run is not None:
         wandb_run.finish()
+
+
+@contextlib.contextmanager
+def env_thread(enabled: bool):
+    """``--overlap``: an executor whose one thread steps the envs (numba on one thread, which releases the GIL
+    while it pushes) beside the gradient steps, which keep torch's threads less one; None without.
+
+    The gradient steps due for an env step run while it is on that thread, so they sample the replay as
+    it was before it: its transitions join the replay when it is back, one env step later than in the
+    sequential loop. The policy that picks each push has every gradient step due before it.
+    """
+    if not enabled:
+        yield None
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(threads - 1, 1))
+    try:
+        with ThreadPoolExecutor(1, initializer=numba.set_num_threads, initargs=(1,)) as pool:
+            yield pool
+    finally:
+        torch.set_num_threads(threads)
 
 
 def chain_pushes(path: Path, env, data) -> torch.Tensor:

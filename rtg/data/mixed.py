@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage, TensorDictPrioritizedReplayBuffer, TensorDictReplayBuffer, TensorStorage
 
 __all__ = ["ONLINE", "OFFLINE", "MixedReplayBuffer", "prioritized_buffer"]
 
@@ -95,21 +95,22 @@ class MixedReplayBuffer:
         batch_size = batch_size or self.batch_size
         if batch_size is None or batch_size < 1:
             raise ValueError(f"batch_size must be >= 1 (give it here or to the constructor), got {batch_size}")
-        parts = []
-        for side, rb, n in ((ONLINE, self.online, self.split(batch_size)[0]),
-                            (OFFLINE, self.offline, self.split(batch_size)[1])):
-            if not n:
-                continue
+        sides = [(side, rb, n) for side, rb, n in zip((ONLINE, OFFLINE), (self.online, self.offline),
+                                                       self.split(batch_size)) if n]
+        for side, rb, n in sides:
             if len(rb) == 0:
                 name = "online" if side == ONLINE else "offline"
                 raise RuntimeError(f"the {name} buffer is empty but the split asks it for {n} rows")
-            td = rb.sample(n)
-            td.set(SIDE_KEY, torch.full(td.shape, side, dtype=torch.long))
-            parts.append(td)
-        if len(parts) > 1:
-            common = set(parts[0].keys(True, True)).intersection(parts[1].keys(True, True))
-            parts = [p.select(*common) for p in parts]
-        return torch.cat(parts, 0)
+        if all(_gathers_directly(rb) for _, rb, _ in sides):
+            parts = [_draw(rb, n) for _, rb, n in sides]
+        else:
+            parts = [dict(rb.sample(n).items(True, True)) for _, rb, n in sides]
+        keys = [k for k in parts[0] if all(k in part for part in parts[1:])]
+        batch = TensorDict({}, batch_size=[batch_size])
+        for key in keys:
+            batch.set(key, torch.cat([part[key] for part in parts]) if len(parts) > 1 else parts[0][key])
+        batch.set(SIDE_KEY, torch.cat([torch.full((n,), side, dtype=torch.long) for side, _, n in sides]))
+        return batch
 
     def update_tensordict_priority(self, data: TensorDictBase) -> None:
         """Send each row's priority (the side's ``priority_key``) back to the side it came from.
@@ -118,14 +119,19 @@ class MixedReplayBuffer:
             KeyError: if ``data`` lacks the priority key (TorchRL would silently reset those
                 priorities to the maximum).
         """
+        side_of_row = data[SIDE_KEY]
         for side, rb in ((ONLINE, self.online), (OFFLINE, self.offline)):
-            rows = data[SIDE_KEY] == side
+            rows = side_of_row == side
             if not rows.any() or not hasattr(rb, "update_tensordict_priority"):
                 continue
             key = getattr(rb, "priority_key", "td_error")
             if key not in data.keys(True):
                 raise KeyError(f"data has no {key!r} entry to update priorities from")
-            rb.update_tensordict_priority(data.select("index", key)[rows])  # (only what the update reads)
+            index, priority = data["index"][rows], data[key][rows]
+            if _gathers_directly(rb) and priority.numel() == index.numel():  # (one value a row: TorchRL's reduction
+                rb.update_priority(index, priority.reshape(-1))              # over a row's values is that value)
+            else:
+                rb.update_tensordict_priority(TensorDict({"index": index, key: priority}, batch_size=index.shape))
 
     def state_dict(self) -> dict:
         return {"online": self.online.state_dict(), "offline": self.offline.state_dict(),
@@ -135,3 +141,23 @@ class MixedReplayBuffer:
         self.online.load_state_dict(state["online"])
         self.offline.load_state_dict(state["offline"])
         self.offline_fraction = state["offline_fraction"]
+
+
+def _gathers_directly(rb) -> bool:
+    """Whether :func:`_draw` reproduces ``rb.sample``: a TensorDict buffer over one flat tensor storage,
+    without transforms or sample units."""
+    storage = getattr(rb, "storage", None)
+    return (isinstance(rb, TensorDictReplayBuffer) and isinstance(storage, TensorStorage) and storage.ndim == 1
+            and not len(rb._transform or ()) and getattr(rb, "_sample_unit", None) is None
+            and not rb._writer.tracks_generations and isinstance(storage._storage, TensorDictBase))
+
+
+def _draw(rb: TensorDictReplayBuffer, n: int) -> dict:
+    """``rb.sample(n)`` as ``{key: tensor}``: the same draw from its sampler (indices and, for a prioritized
+    one, importance weights), gathered from the storage's tensors by ``index_select``. TorchRL's own path
+    indexes a TensorDict and sets the sample's info through it, about 3x the cost of the draw itself
+    (``bench/train_step.py``); a test holds the two equal."""
+    index, info = rb.sampler.sample(rb.storage, n)
+    stored = rb.storage._storage  # (only the rows written so far are drawn)
+    rows = {key: stored.get(key).index_select(0, index) for key in stored.keys(True, True)}
+    return rows | {"index": index} | {key: torch.as_tensor(value) for key, value in info.items()}

@@ -32,7 +32,7 @@ __all__ = ["compiled_model", "stage_residuals", "trajectory_overlaps"]
 _FD_STEP = 1e-6
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, nogil=True, cache=True)
 def _stages(poses, q, disp, model, params, order, value, d_next, d_cur, d_q):
     """Λ_k (and with ``order`` 2 its Jacobians) of every candidate e and sub-step k = 1..h.
 
@@ -81,7 +81,7 @@ def _stages(poses, q, disp, model, params, order, value, d_next, d_cur, d_q):
                 d_cur[e, k, r, m] += (plus[r] - minus[r]) / (2 * _FD_STEP)
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, nogil=True, cache=True)
 def _overlaps(poses, model, out):
     bsz, stages = poses.shape[0], poses.shape[1]
     for e in nb.prange(bsz):

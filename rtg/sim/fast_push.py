@@ -322,7 +322,7 @@ def tracking_force_jacobian(p0, params, m0, i0, saturated, d_pose, d_start):
     if not (saturated >> 2) & 1:  # torque = spin sin(−θ0)
         d_pose[2, 2] += spin * math.cos(p0[0, 2])
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(parallel=True, nogil=True, cache=True)
 def _drive_batch(state, start, disp, substeps, model, params, options, out, poses, iterations, converged, overlaps):
     """All pushes of a batch; each element runs its sub-steps sequentially, elements in parallel.
 

@@ -253,3 +253,29 @@ def test_td3_bc_pulls_the_actor_to_the_offline_actions_only():
         agent.update(batch.clone())
     assert miss(agent, offline) < 0.3 * before
     assert miss(agent, offline) < 0.5 * miss(agent, ~offline)  # the online rows' actions are not cloned
+
+
+def test_overlap_lags_the_replay_one_env_step_and_its_runs_repeat_and_resume_exactly(tmp_path, monkeypatch):
+    from rtg.data.mixed import MixedReplayBuffer
+    from rtg.search import generate_dataset
+
+    recipe = _recipe()
+    generate_dataset(tmp_path / "data", "gathering", transitions=50, breadth=1, depth=1, pairs=1, progress=False)
+    seen = []  # the online rows each gradient step's batch was drawn from
+    sample = MixedReplayBuffer.sample
+    monkeypatch.setattr(MixedReplayBuffer, "sample", lambda rb, *a: seen.append(len(rb.online)) or sample(rb, *a))
+    curve = lambda run: [{k: v for k, v in json.loads(line).items() if not k.startswith("time_")}  # noqa: E731
+                         for line in (run / "metrics.jsonl").read_text().splitlines()]
+    threads = torch.get_num_threads()
+    sequential = curve(_run(recipe, tmp_path / "sequential", "rtg", 400, tmp_path / "data"))
+    assert seen[:4] == [200, 200, 208, 208]  # (8 envs, a gradient step per 4 interactions from 200 on)
+    seen.clear()
+    overlapped = curve(_run(recipe, tmp_path / "overlap", "rtg", 400, tmp_path / "data", overlap=True))
+    assert seen[:4] == [192, 192, 200, 200]  # the env step in flight joins the replay after its gradient steps
+    assert torch.get_num_threads() == threads
+    assert [r["grad_steps"] for r in overlapped] == [r["grad_steps"] for r in sequential]
+    assert curve(_run(recipe, tmp_path / "again", "rtg", 400, tmp_path / "data", overlap=True)) == overlapped
+    _run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", stop_after=200, overlap=True)
+    assert curve(_run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", overlap=True)) == overlapped
+    with pytest.raises(ValueError, match="--overlap steps the envs"):
+        recipe.validate(recipe.Config(method="bc", overlap=True))

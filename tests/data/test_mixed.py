@@ -59,3 +59,27 @@ def test_missing_priority_key_and_bad_arguments_raise():
         rb.sample()
     with pytest.raises(RuntimeError, match="offline buffer is empty"):
         MixedReplayBuffer(rb.online, prioritized_buffer(10)).sample(4)
+
+
+def test_direct_gather_draws_what_torchrl_sampling_draws_and_updates_the_same_priorities():
+    from rtg.data.mixed import _gathers_directly
+
+    def mixed():  # two seeded sides, one of them written past its capacity (the storage wraps)
+        online = prioritized_buffer(64, data=_side(50, 0), seed=3)
+        online.extend(_side(40, 2))
+        return MixedReplayBuffer(online, prioritized_buffer(100, data=_side(80, 1), seed=4), batch_size=48)
+
+    direct, reference = mixed(), mixed()
+    assert _gathers_directly(direct.online) and _gathers_directly(direct.offline)
+    reference.online._transform.append(lambda td: td)  # (a transform: the buffer takes TorchRL's own path)
+    assert not _gathers_directly(reference.online)
+    for round_ in range(5):
+        a, b = direct.sample(), reference.sample()
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in a.keys(True, True):
+            assert a[key].dtype == b[key].dtype and torch.equal(a[key], b[key]), (round_, key)
+        a["td_error"] = b["td_error"] = torch.rand(48, generator=torch.Generator().manual_seed(round_))
+        direct.update_tensordict_priority(a)
+        reference.update_tensordict_priority(b)
+        assert _total(direct.online) == _total(reference.online)
+        assert _total(direct.offline) == _total(reference.offline)
