@@ -81,14 +81,16 @@ def main() -> None:
     threads = {"torch_threads": torch.get_num_threads(), "numba_threads": numba.get_num_threads()}
     rows = [continue_run(run, args.interactions, args.overlap) | threads for run in args.runs]
     phases = list(rows[0]["seconds"])
-    print(f"{'run':>44} {'thr':>3} {'overlap':>7} " + " ".join(f"{p:>8}" for p in phases) + f" {'ms/int':>7} {'min/run':>7}")
+    print(f"{'run':>44} {'thr':>3} {'overlap':>7} " + " ".join(f"{p:>8}" for p in phases)
+          + f" {'ms/int':>7} {'min/run':>7}")
     once = ("eval", "checkpoint")  # (once per evaluation interval, not per interaction)
     for row in rows:
         per = {p: 1e3 * s / (row["eval_interval"] if p in once else row["timed_interactions"])
                for p, s in row["seconds"].items()}
         row["ms_per_interaction"] = per
         row["projected_min"] = sum(per.values()) * args.budget / 1e3 / 60
-        print(f"{row['run'][-44:]:>44} {row['torch_threads']:>3} {str(row['overlap']):>7} " + " ".join(f"{per[p]:>8.3f}" for p in phases)
+        print(f"{row['run'][-44:]:>44} {row['torch_threads']:>3} {str(row['overlap']):>7} "
+              + " ".join(f"{per[p]:>8.3f}" for p in phases)
               + f" {sum(per.values()):>7.2f} {row['projected_min']:>7.1f}")
     print(f"(ms per interaction over {args.interactions:,} interactions beyond each checkpoint, evaluation and "
           f"checkpoint per interaction of their interval; minutes per {args.budget:,}-interaction run at that rate)")

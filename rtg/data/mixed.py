@@ -154,10 +154,10 @@ def _gathers_directly(rb) -> bool:
 
 def _draw(rb: TensorDictReplayBuffer, n: int) -> dict:
     """``rb.sample(n)`` as ``{key: tensor}``: the same draw from its sampler (indices and, for a prioritized
-    one, importance weights), gathered from the storage's tensors by ``index_select``. TorchRL's own path
-    indexes a TensorDict and sets the sample's info through it, about 3x the cost of the draw itself
-    (``bench/train_step.py``); a test holds the two equal."""
+    one, importance weights), gathered from the storage's tensors by ``index_select`` instead of through
+    TorchRL's TensorDict indexing and info setting (``bench/resumed_run.py`` times the loop's sampling);
+    a test holds the two equal."""
     index, info = rb.sampler.sample(rb.storage, n)
     stored = rb.storage._storage  # (only the rows written so far are drawn)
-    rows = {key: stored.get(key).index_select(0, index) for key in stored.keys(True, True)}
+    rows = {key: stored.get(key).index_select(0, index) for key in stored.keys(True, True) if key != "index"}
     return rows | {"index": index} | {key: torch.as_tensor(value) for key, value in info.items()}
