@@ -64,7 +64,7 @@ from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.envs import PushEnv
 from rtg.envs.dynamics import DYNAMICS_BACKENDS
 from rtg.files import atomic_write_text, exclusive_lock
-from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info
+from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info, torch_threads
 from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
 from rtg.search.dataset import is_complete
 from rtg.search.figures import chain
@@ -506,13 +506,9 @@ def env_thread(enabled: bool):
     if not enabled:
         yield None
         return
-    threads = torch.get_num_threads()
-    torch.set_num_threads(max(threads - 1, 1))
-    try:
-        with ThreadPoolExecutor(1, initializer=numba.set_num_threads, initargs=(1,)) as pool:
-            yield pool
-    finally:
-        torch.set_num_threads(threads)
+    with torch_threads(max(torch.get_num_threads() - 1, 1)), \
+            ThreadPoolExecutor(1, initializer=numba.set_num_threads, initargs=(1,)) as pool:
+        yield pool
 
 
 def chain_pushes(path: Path, env, data) -> torch.Tensor:

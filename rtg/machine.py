@@ -8,17 +8,20 @@ float32 on a CPU with AMX and 10–18× slower on one without native bf16 units 
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import os
 import platform
 import time
 import warnings
+from collections.abc import Iterator
 from functools import cache
 from pathlib import Path
 
 import torch
 
 __all__ = ["BF16_FLAGS", "PRECISION_CHOICES", "choose_precision", "cpu_flags", "cpu_model", "machine_info",
-           "native_bf16"]
+           "native_bf16", "torch_threads"]
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # x86 CPU flags of native bfloat16 matrix arithmetic
 _REPORTED_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512_vnni", *BF16_FLAGS, "amx_tile", "amx_int8")
@@ -63,6 +66,51 @@ def machine_info() -> dict:
     return {"cpu": cpu_model(), "cpu_flags": [f for f in _REPORTED_FLAGS if f in flags],
             "logical_cpus": os.cpu_count(), "native_bf16": native_bf16(), "machine": platform.machine(),
             "python": platform.python_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+
+
+@cache
+def _omp_set_num_threads():
+    """``omp_set_num_threads`` of the OpenMP runtime torch is linked with, or None where there is none."""
+    if not torch.backends.openmp.is_available():
+        return None
+    for library in sorted((Path(torch.__file__).parent / "lib").glob("libtorch_cpu.*")):
+        try:
+            setter = ctypes.CDLL(str(library)).omp_set_num_threads
+        except (OSError, AttributeError):
+            continue
+        setter.argtypes, setter.restype = [ctypes.c_int], None
+        return setter
+    return None
+
+
+@contextlib.contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """Torch's intra-op threads on the calling thread set to ``count`` inside the block, restored after.
+
+    Where torch runs on OpenMP this sets OpenMP's thread count and leaves MKL's thread settings alone:
+    ``torch.set_num_threads(n)`` with n > 1 (even the count it has) also calls MKL's thread functions,
+    after which torch 2.14's batched LU solves of matrices over 128 rows fail for the rest of the process
+    ("Pivots given to lu_solve must all be greater or equal to 1"; ``tests/test_machine.py``).
+
+    Args:
+        count: threads inside the block, at least 1.
+
+    Raises:
+        ValueError: if ``count`` is below 1.
+
+    Example:
+        >>> with torch_threads(1):
+        ...     torch.get_num_threads()
+        1
+    """
+    if count < 1:
+        raise ValueError(f"count must be at least 1, got {count}")
+    before, setter = torch.get_num_threads(), _omp_set_num_threads() or torch.set_num_threads
+    setter(count)
+    try:
+        yield
+    finally:
+        setter(before)
 
 
 def native_bf16(device: str | torch.device = "cpu") -> bool:

@@ -3,6 +3,7 @@
 import warnings
 
 import pytest
+import torch
 
 from rtg import machine
 
@@ -34,3 +35,18 @@ def test_bfloat16_asked_for_without_native_units_is_kept_with_a_warning(monkeypa
         assert machine.choose_precision("bfloat16") == ("bfloat16", "asked for")
     with pytest.raises(ValueError, match=r"precision must be one of \('auto', 'float32', 'bfloat16'\)"):
         machine.choose_precision("fp16")
+
+
+def test_torch_threads_sets_and_restores_the_count_and_leaves_batched_lu_solves_working():
+    threads = torch.get_num_threads()
+    for count in (1, threads):
+        with machine.torch_threads(count):
+            assert torch.get_num_threads() == count
+        assert torch.get_num_threads() == threads
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(3, 160, 160, generator=gen, dtype=torch.float64) + 160 * torch.eye(160, dtype=torch.float64)
+    b = torch.randn(3, 160, generator=gen, dtype=torch.float64)  # (over 128 rows: MKL's threaded LU)
+    x = torch.linalg.solve(a, b)
+    assert torch.allclose(torch.einsum("bij,bj->bi", a, x), b, atol=1e-10)
+    with pytest.raises(ValueError, match="count must be at least 1"):
+        machine.torch_threads(0).__enter__()
