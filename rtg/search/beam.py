@@ -22,6 +22,7 @@ its best rank stays the best seen); ``patience=1`` is Algorithm 1.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -32,11 +33,39 @@ from tensordict import TensorDict
 from rtg.envs.push_env import PushEnv
 from rtg.reverse import ChainShotOptions, ReverseSimulator, replay_gap
 
-__all__ = ["GAP_TOLERANCE", "SearchStats", "beam_search", "genuine", "rank", "sample_pushes", "transitions"]
+__all__ = ["GAP_TOLERANCE", "SearchSettings", "SearchStats", "beam_search", "genuine", "rank", "sample_pushes", "transitions"]
 
 # a predecessor whose replay lands within this mean object-centre distance of its successor is a
 # genuine one (its chain to the goal holds): 1 % of the push stride
 GAP_TOLERANCE = 0.02
+
+
+@dataclass(frozen=True)
+class SearchSettings:
+    """The settings of Algorithm 1 and their defaults, one place for :func:`beam_search`,
+    :func:`rtg.search.generate_dataset` and ``recipes/generate.py`` (a dataset records them in its config).
+
+    Example:
+        >>> SearchSettings.of({"breadth": 2, "seed": 0})
+        SearchSettings(breadth=2, depth=16, min_improvement=0.0, gap_tolerance=0.02, patience=1, candidates=48, require_converged=False, focus_shots=True)
+    """
+
+    breadth: int = 8
+    depth: int = 16
+    min_improvement: float = 0.0
+    gap_tolerance: float = GAP_TOLERANCE
+    patience: int = 1
+    candidates: int = 48  # (continuous actions only)
+    require_converged: bool = False  # (the replay alone decides; see beam_search)
+    focus_shots: bool = True  # (hinged scenes only)
+
+    @classmethod
+    def of(cls, config: dict) -> SearchSettings:
+        """The settings a dataset's recorded ``config`` holds (the defaults for those it leaves out)."""
+        return cls(**{f.name: config[f.name] for f in dataclasses.fields(cls) if f.name in config})
+
+
+_DEFAULT = SearchSettings()
 
 
 def rank(state: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -163,19 +192,19 @@ def beam_search(
     env: PushEnv,
     goal_states: torch.Tensor,
     target_states: torch.Tensor,
-    breadth: int = 4,
-    depth: int = 16,
-    min_improvement: float = 0.0,
-    patience: int = 1,
-    gap_tolerance: float = GAP_TOLERANCE,
+    breadth: int = _DEFAULT.breadth,
+    depth: int = _DEFAULT.depth,
+    min_improvement: float = _DEFAULT.min_improvement,
+    patience: int = _DEFAULT.patience,
+    gap_tolerance: float = _DEFAULT.gap_tolerance,
     reverse: ReverseSimulator | None = None,
     max_candidates: int = 384,
     return_stats: bool = False,
     progress=None,
-    candidates: int = 48,
+    candidates: int = _DEFAULT.candidates,
     generator: torch.Generator | None = None,
-    require_converged: bool = True,
-    focus_shots: bool = True,
+    require_converged: bool = _DEFAULT.require_converged,
+    focus_shots: bool = _DEFAULT.focus_shots,
 ) -> TensorDict | tuple[TensorDict, SearchStats]:
     """Algorithm 1 for the pairs ``(goal_states[p], target_states[p])``, all pairs at once.
 
@@ -203,7 +232,7 @@ def beam_search(
         require_converged: False: the replay alone decides (any admissible candidate whose
             replay lands within ``gap_tolerance``, whatever the SQP's status): the chain to the
             goal holds just as well, and where the solver stalls short of its tolerance the
-            replay still finds predecessors. Only predecessors that are admissible states
+            replay still finds predecessors. True: a node's SQP must have converged as well. Only predecessors that are admissible states
             (``env.task.admissible``: no overlap, closed hinges) are stored at all.
         focus_shots: in hinged scenes, the reverse simulator's full chain shot goes only to the
             candidates whose shot starts closer to the pair's target than their node (the

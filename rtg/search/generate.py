@@ -25,31 +25,11 @@ from tqdm import tqdm
 
 import rtg
 from rtg.files import exclusive_lock
-from rtg.search.beam import GAP_TOLERANCE, beam_search, genuine
+from rtg.search.beam import GAP_TOLERANCE, SearchSettings, beam_search, genuine
 from rtg.search.dataset import (finished_shards, load_dataset, read_metadata, read_round, write_metadata,
                                  write_shard)
 
 GENERATION_BACKENDS = ("processes", "ray")  # where the rounds of a generation run
-
-
-@dataclasses.dataclass(frozen=True)
-class SearchSettings:
-    """The :func:`rtg.search.beam_search` settings of a generation, with its defaults: two differ from
-    ``beam_search``'s own (breadth 8, and ``require_converged=False``: the replay alone decides)."""
-
-    breadth: int = 8
-    depth: int = 16
-    min_improvement: float = 0.0
-    gap_tolerance: float = GAP_TOLERANCE
-    patience: int = 1
-    candidates: int = 48  # (continuous actions only)
-    require_converged: bool = False
-    focus_shots: bool = True  # (hinged scenes only)
-
-    @classmethod
-    def of(cls, config: dict) -> SearchSettings:
-        """The settings a dataset's recorded ``config`` holds (the defaults for those it leaves out)."""
-        return cls(**{f.name: config[f.name] for f in dataclasses.fields(cls) if f.name in config})
 
 
 _DEFAULT = SearchSettings()

@@ -11,7 +11,7 @@ import rtg
 from rtg.search import (GAP_TOLERANCE, beam_search, branching, generate_dataset, load_dataset, pushes_to_goal, rank,
                         return_lower_bound, sample_pushes)
 
-SMALL = dict(breadth=2, depth=2)
+SMALL = dict(breadth=2, depth=2, require_converged=True)  # (certified nodes: the tests below tell them apart)
 
 
 @pytest.fixture(scope="module")
@@ -156,7 +156,7 @@ def test_patience_searches_on_past_stale_depths(search):
 
 def test_a_search_is_deterministic(search):
     env, goals, targets, data, _ = search
-    again = beam_search(env, goals, targets, breadth=SMALL["breadth"], depth=1)  # depth 1 only, to save time
+    again = beam_search(env, goals, targets, **SMALL | {"depth": 1})  # depth 1 only, to save time
     assert (again == data[data["depth"] == 1]).all()
 
 
@@ -178,7 +178,7 @@ def test_resuming_gives_the_uninterrupted_dataset_and_wrong_task_is_refused(tmp_
     resumed = generate_dataset(tmp_path / "part", transitions=100, **opts)
     a, b = load_dataset(tmp_path / "whole"), load_dataset(tmp_path / "part", task="gathering")
     assert (a == b).all() and resumed["transitions"] == whole["transitions"] == a.batch_size[0]
-    assert whole["config"]["require_converged"] is False  # the recipe's default: the replay alone decides
+    assert whole["config"]["require_converged"] is False  # the default: the replay alone decides
     assert torch.equal(a["genuine"], a["gap"] <= GAP_TOLERANCE)
     with pytest.raises(ValueError, match="sorting"):
         load_dataset(tmp_path / "whole", task="sorting")
