@@ -4,7 +4,8 @@ Samples ``--count`` rows of an RTG dataset whose candidate converged but replaye
 ``--tolerance`` from its successor node, and as many that replayed exactly (gap ≤ 1e-6), reverses
 each (node, action) again with the current :class:`~rtg.reverse.ReverseSimulator` and counts the
 statuses: a step whose trajectory sits at a saddle of some sub-step's potential comes back
-``saddle``. Run it on a dataset generated before the saddle test existed.
+``saddle``. On a dataset generated before the saddle test existed it tells how many of its misses
+were saddles; on one generated with it, how many misses the test leaves that are not.
 
 Usage:
     python bench/saddles.py [--dataset data/gathering] [--count 24] [--seed 0]
