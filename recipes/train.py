@@ -47,7 +47,7 @@ import io
 import json
 import time
 import typing
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +65,7 @@ from rtg.envs import PushEnv
 from rtg.envs.dynamics import DYNAMICS_BACKENDS
 from rtg.files import atomic_write_text, exclusive_lock
 from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info, torch_threads
+from rtg.sim.work_sharing import SharedChunks, share_with
 from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
 from rtg.search.dataset import is_complete
 from rtg.search.figures import chain
@@ -458,8 +459,8 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
                     grad_steps += 1
             if stepping is not None:
                 lap.start()
-                out, td = stepping.result()
-                lap("env")  # (the wait for the env thread: what it costs beyond the gradient steps)
+                out, td = stepper.result(stepping)
+                lap("env")  # (the env step beyond the gradient steps, which the main thread helps with)
                 interactions += store(out)
                 lap("extend")
             if budget < cfg.learning_starts:
@@ -494,21 +495,42 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
         wandb_run.finish()
 
 
+class EnvThread:
+    """``--overlap``'s env thread: ``submit`` an env step to it; ``result`` waits for the step, the main
+    thread meanwhile pushing the step's remaining batch elements itself (:mod:`rtg.sim.work_sharing`)."""
+
+    def __init__(self, pool: ThreadPoolExecutor, chunks: SharedChunks):
+        self.pool, self.chunks = pool, chunks
+
+    def submit(self, fn, *args) -> Future:
+        return self.pool.submit(fn, *args)
+
+    def result(self, future: Future):
+        self.chunks.help_until(future)
+        return future.result()
+
+
 @contextlib.contextmanager
 def env_thread(enabled: bool):
-    """``--overlap``: an executor whose one thread steps the envs (numba on one thread, which releases the GIL
+    """``--overlap``: an :class:`EnvThread` that steps the envs (numba on one thread, which releases the GIL
     while it pushes) beside the gradient steps, which keep torch's threads less one; None without.
 
     The gradient steps due for an env step run while it is on that thread, so they sample the replay as
     it was before it: its transitions join the replay when it is back, one env step later than in the
-    sequential loop. The policy that picks each push has every gradient step due before it.
+    sequential loop. The policy that picks each push has every gradient step due before it. Once its
+    gradient steps are done, the main thread pushes batch elements of the env step in flight too.
     """
     if not enabled:
         yield None
         return
-    with torch_threads(max(torch.get_num_threads() - 1, 1)), \
-            ThreadPoolExecutor(1, initializer=numba.set_num_threads, initargs=(1,)) as pool:
-        yield pool
+    chunks = SharedChunks()
+
+    def start() -> None:
+        numba.set_num_threads(1)
+        share_with(chunks)
+
+    with torch_threads(max(torch.get_num_threads() - 1, 1)), ThreadPoolExecutor(1, initializer=start) as pool:
+        yield EnvThread(pool, chunks)
 
 
 def chain_pushes(path: Path, env, data) -> torch.Tensor:

@@ -34,6 +34,7 @@ from rtg.sim.terms.body import damping_compiled
 from rtg.sim.terms.contact import contact_candidates_compiled, contact_stencil_compiled
 from rtg.sim.terms.kinematics import world_offset_compiled, world_offset_jacobian_compiled
 from rtg.sim.terms.two_point import friction_compiled, hinge_compiled, lagged_friction_compiled
+from rtg.sim.work_sharing import run_shared
 
 __all__ = [
     "CompiledModel", "compiled_model", "drive_pusher_compiled", "energy_compiled", "max_friction_stencils",
@@ -428,8 +429,16 @@ def drive_pusher_compiled(sim, state: np.ndarray, start: np.ndarray, disp: np.nd
     iterations = np.zeros(state.shape[0], dtype=np.int64)
     converged = np.zeros(state.shape[0], dtype=np.bool_)
     overlaps = np.zeros(state.shape[0], dtype=np.int64)
-    _drive_batch(np.ascontiguousarray(state), np.ascontiguousarray(start), np.ascontiguousarray(disp), int(substeps),
-                 model, params, options, out, poses, iterations, converged, overlaps)
+    state, start, disp = np.ascontiguousarray(state), np.ascontiguousarray(start), np.ascontiguousarray(disp)
+
+    def element(e: int) -> None:  # (each element is pushed alone: the same whichever thread runs it)
+        one = slice(e, e + 1)
+        _drive_batch(state[one], start[one], disp[one], int(substeps), model, params, options, out[one], poses[one],
+                     iterations[one], converged[one], overlaps[one])
+
+    if not run_shared(element, state.shape[0]):  # (rtg.sim.work_sharing: --overlap's main thread helps)
+        _drive_batch(state, start, disp, int(substeps), model, params, options, out, poses, iterations, converged,
+                     overlaps)
     if (overlaps == 1).any():
         raise ValueError(f"state has overlapping bodies in batch elements {np.nonzero(overlaps == 1)[0].tolist()}")
     if (overlaps == 2).any():
