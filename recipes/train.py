@@ -65,10 +65,10 @@ from rtg.envs import PushEnv
 from rtg.envs.dynamics import DYNAMICS_BACKENDS
 from rtg.files import atomic_write_text, exclusive_lock
 from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info, torch_threads
-from rtg.sim.work_sharing import SharedChunks, share_with
 from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
 from rtg.search.dataset import is_complete
 from rtg.search.figures import chain
+from rtg.sim.work_sharing import SharedChunks, share_with
 
 DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # App. D, object shifts in U(±δ)²
 # what the run.json of runs made before None meant "the task's default" hold for it
