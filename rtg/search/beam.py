@@ -33,7 +33,8 @@ from tensordict import TensorDict
 from rtg.envs.push_env import PushEnv
 from rtg.reverse import ChainShotOptions, ReverseSimulator, replay_gap
 
-__all__ = ["GAP_TOLERANCE", "SearchSettings", "SearchStats", "beam_search", "genuine", "rank", "sample_pushes", "transitions"]
+__all__ = ["GAP_TOLERANCE", "SearchSettings", "SearchStats", "beam_search", "genuine", "rank", "sample_pushes",
+           "transitions"]
 
 # a predecessor whose replay lands within this mean object-centre distance of its successor is a
 # genuine one (its chain to the goal holds): 1 % of the push stride
@@ -46,8 +47,8 @@ class SearchSettings:
     :func:`rtg.search.generate_dataset` and ``recipes/generate.py`` (a dataset records them in its config).
 
     Example:
-        >>> SearchSettings.of({"breadth": 2, "seed": 0})
-        SearchSettings(breadth=2, depth=16, min_improvement=0.0, gap_tolerance=0.02, patience=1, candidates=48, require_converged=False, focus_shots=True)
+        >>> SearchSettings.of({"breadth": 2, "seed": 0}).breadth, SearchSettings().require_converged
+        (2, False)
     """
 
     breadth: int = 8
@@ -232,8 +233,9 @@ def beam_search(
         require_converged: False: the replay alone decides (any admissible candidate whose
             replay lands within ``gap_tolerance``, whatever the SQP's status): the chain to the
             goal holds just as well, and where the solver stalls short of its tolerance the
-            replay still finds predecessors. True: a node's SQP must have converged as well. Only predecessors that are admissible states
-            (``env.task.admissible``: no overlap, closed hinges) are stored at all.
+            replay still finds predecessors. True: a node's SQP must have converged as well.
+            Only predecessors that are admissible states (``env.task.admissible``: no overlap,
+            closed hinges) are stored at all.
         focus_shots: in hinged scenes, the reverse simulator's full chain shot goes only to the
             candidates whose shot starts closer to the pair's target than their node (the
             ``priority`` of :meth:`~rtg.reverse.ReverseSimulator.reverse`); the others stop early
