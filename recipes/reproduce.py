@@ -224,7 +224,7 @@ def seconds_per_interaction(run: Run, out: Path) -> float | None:
 
 def learner_label(folder: Path, preset: str) -> str:
     """The learner a run in ``folder`` trained with, by name: the preset whose options its ``run.json`` holds,
-    ``"paper"`` for the Table 2 MLP that BC, CQL and TD3 take under every preset, else ``preset``."""
+    ``"paper"`` for the Table 2 MLP (which BC and CQL take under every preset), else ``preset``."""
     info = folder / "run.json"
     if not info.exists():
         return preset

@@ -28,10 +28,11 @@ a checkpoint after every evaluation (the run resumes from it when started again 
 options; killed at any moment, a resumed run gives the uninterrupted run's metrics) and, with
 ``--wandb``, an offline W&B run. ``--precision auto`` trains in bfloat16 only where the CPU has
 native bf16 units (:func:`rtg.machine.choose_precision`); the log says which and why.
-``--preset`` picks the Q learner of DQN / Double DQN: ``best`` (the default), the learner the
-results support (log Q with the object network of width 32, ``results/README.md``), or ``paper``,
-Table 2's (the MLP [512, 512, 128] and the TD loss); ``--value-transform``, ``--network`` and
-``--hidden`` override it one by one. Every other default is the paper's value where it gives one.
+``--preset`` picks the learner of DQN / Double DQN and TD3: ``best`` (the default), the learner the
+results support (log Q with the object network of width 32, ``results/README.md``; for TD3 log-Q
+critics with the object actor and critic of width 64), or ``paper``, Table 2's (the MLP
+[512, 512, 128] and the TD loss); ``--value-transform``, ``--network`` and ``--hidden`` override it
+one by one. Every other default is the paper's value where it gives one.
 ``--overlap`` steps the envs on a thread of their own while the learner takes its gradient steps
 (two cores at work instead of one after the other; those steps then sample the replay without the
 env step in flight, :func:`env_thread`).
@@ -75,11 +76,13 @@ DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # Ap
 LEGACY_DEFAULTS = {"gamma": -1.0, "domain_randomization": -1.0, "dataset": ""}
 ALGOS = ("dqn", "ddqn", "td3")
 PAPER_LEARNER = {"value_transform": "none", "network": "mlp", "hidden": "512,512,128"}  # Table 2
-# the Q learner of each --preset, per algorithm (log Q needs Double DQN); TD3, BC and CQL have the paper's MLP
+# the learner of each --preset, per algorithm (log Q needs Double DQN or TD3's twin critics; TD3: the object
+# actor and critic); BC and CQL have the paper's MLP
 PRESETS = {
     "best": {"ddqn": {"value_transform": "log", "network": "objects", "hidden": "32"},
-             "dqn": {"value_transform": "none", "network": "objects", "hidden": "32"}},
-    "paper": {"ddqn": PAPER_LEARNER, "dqn": PAPER_LEARNER},
+             "dqn": {"value_transform": "none", "network": "objects", "hidden": "32"},
+             "td3": {"value_transform": "log", "network": "objects", "hidden": "64"}},
+    "paper": {"ddqn": PAPER_LEARNER, "dqn": PAPER_LEARNER, "td3": PAPER_LEARNER},
 }
 
 
@@ -153,7 +156,7 @@ class Config:
     loss: str = "l2"  # "l2" | "smooth_l1" (DQN / DDQN TD loss)
     max_grad_norm: float = 0.0  # > 0: clip the gradient norm (DQN / DDQN)
     preset: str = "best"  # the Q learner: "best" | "paper" (PRESETS; the three options below override it)
-    value_transform: str | None = None  # "none" | "log": DDQN learns log Q (rtg.algos.LogValueDQNLoss); None: the preset's
+    value_transform: str | None = None  # "none" | "log": DDQN (rtg.algos.LogValueDQNLoss) or TD3's critics learn log Q; None: the preset's
     floor_pushes: int = 0  # log Q: values below gamma^floor_pushes are not told apart (0: the horizon)
     return_bound: bool = False  # RTG rows learn toward at least the return of their replayed chain (log Q only)
     priority_alpha: float = 0.6  # PER exponent of both replay sides (0: uniform sampling)
@@ -181,10 +184,10 @@ class Config:
     wandb: bool = False
 
     def __post_init__(self):
-        """Take the learner options left at None from the preset (the paper's MLP for TD3, BC and CQL)."""
+        """Take the learner options left at None from the preset (the paper's MLP for BC and CQL)."""
         if self.preset not in PRESETS:
             raise ValueError(f"--preset must be one of {tuple(PRESETS)}, got {self.preset!r}")
-        plain = self.algo == "td3" or self.method in METHOD and not METHOD[self.method].interacts
+        plain = self.method in METHOD and not METHOD[self.method].interacts
         learner = PAPER_LEARNER if plain else PRESETS[self.preset].get(self.algo, PAPER_LEARNER)
         for name, value in learner.items():
             if getattr(self, name) is None:
@@ -369,7 +372,8 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
 
     hidden = [int(h) for h in cfg.hidden.split(",")]
     if cfg.algo == "td3":
-        agent = make_td3(env, gamma, cfg.lr, num_cells=hidden, bc_weight=cfg.bc_weight, architecture=cfg.network)
+        agent = make_td3(env, gamma, cfg.lr, num_cells=hidden, bc_weight=cfg.bc_weight, architecture=cfg.network,
+                         value_transform=cfg.value_transform, floor_pushes=cfg.floor_pushes)
     elif cfg.method == "bc":
         agent = make_bc(env, cfg.lr, num_cells=hidden)
     elif cfg.method == "cql":

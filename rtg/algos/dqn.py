@@ -20,7 +20,7 @@ from torchrl.objectives import DQNLoss, HardUpdate, LossModule, ValueEstimators
 from torchrl.objectives.utils import distance_loss
 
 from rtg.algos.networks import BFloat16Hidden, ObjectQNetwork
-from rtg.algos.q_step import RETURN_BOUND_KEY, QStep, log_value_target
+from rtg.algos.q_step import RETURN_BOUND_KEY, QStep, log_value_target, start_at_floor
 from rtg.envs.push_env import PushEnv
 
 __all__ = ["ARCHITECTURES", "LOSS_FUNCTIONS", "METHODS", "PRECISIONS", "RETURN_BOUND_KEY", "TABLE2_GAMMA",
@@ -199,8 +199,7 @@ def make_dqn(env: PushEnv, gamma: float, lr: float = 5e-5, double: bool = True, 
     qnet = q_network(env, num_cells, layer_norm, architecture, precision)
     if value_transform == "log":
         floor = (floor_pushes or env.horizon) * math.log(gamma)
-        with torch.no_grad():  # start pessimistic, as Q = 0 does: values rise from the reward, one push per backup
-            [m for m in qnet.modules() if isinstance(m, torch.nn.Linear)][-1].bias.fill_(floor)
+        start_at_floor(qnet, floor)
         loss = LogValueDQNLoss(qnet, gamma, log_floor=floor, loss_function=loss_function)
     else:
         loss = DQNLoss(qnet, loss_function=loss_function, delay_value=True, double_dqn=double)

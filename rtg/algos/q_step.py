@@ -21,7 +21,7 @@ from tensordict import TensorDictBase
 from torchrl.objectives import DQNLoss
 from torchrl.objectives.utils import distance_loss
 
-__all__ = ["QStep", "log_value_target"]
+__all__ = ["QStep", "log_value_target", "start_at_floor"]
 
 RETURN_BOUND_KEY = "return_lower_bound"
 
@@ -34,6 +34,13 @@ def log_value_target(reward: torch.Tensor, alive: torch.Tensor, u_next: torch.Te
     if bound is not None:
         q_target = torch.maximum(q_target, bound.to(q_target.dtype))
     return q_target.clamp_min(math.exp(log_floor)).log().clamp_max(log_ceiling)
+
+
+def start_at_floor(net: torch.nn.Module, log_floor: float) -> None:
+    """Set the bias of ``net``'s last linear layer to ``log_floor``: a log-value network starts pessimistic,
+    as Q = 0 does, and its values rise from the reward, one push per backup."""
+    with torch.no_grad():
+        [m for m in net.modules() if isinstance(m, torch.nn.Linear)][-1].bias.fill_(log_floor)
 
 
 class QStep:

@@ -1,26 +1,68 @@
 """TD3 (Fujimoto et al., 2018) for the continuous push (x, y, Δx, Δy), from TorchRL parts (paper §5.3).
 
 The same agent interface as :class:`rtg.algos.DQNAgent` (``policy``, ``exploration``, ``greedy``,
-``update``, ``state_dict``), so ``recipes/train.py`` runs either.
+``update``, ``state_dict``), so ``recipes/train.py`` runs either. Its critics can learn log Q, as the
+log-Q Double DQN does (:class:`LogValueTD0`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.modules import MLP, AdditiveGaussianModule, TanhModule, ValueOperator
-from torchrl.objectives import SoftUpdate, TD3Loss
+from torchrl.objectives import LossModule, SoftUpdate, TD3Loss
+from torchrl.objectives.value import TD0Estimator
 
 from rtg.algos.networks import ObjectActor, ObjectCritic
+from rtg.algos.q_step import log_value_target, start_at_floor
 from rtg.data.mixed import OFFLINE, SIDE_KEY
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["TD3_ARCHITECTURES", "TD3Agent", "make_td3"]
+__all__ = ["TD3_ARCHITECTURES", "TD3_VALUE_TRANSFORMS", "LogValueTD0", "TD3Agent", "make_td3"]
 
 TD3_ARCHITECTURES = ("mlp", "objects")
+TD3_VALUE_TRANSFORMS = ("none", "log")
+
+
+class LogValueTD0(TD0Estimator):
+    """TD(0) targets for critics that output ``u = log Q``: ``log(r + γ (1 − terminated) exp(u'))``, kept in
+    ``[log_floor, log_ceiling]`` (:func:`rtg.algos.q_step.log_value_target`, the log-Q Double DQN's target).
+
+    :class:`~torchrl.objectives.TD3Loss` gives it ``u'``, the smaller of the twin target critics at the
+    target actor's smoothed action, so the twin minimum and the smoothing are TD3's own. Under a sparse
+    0/1 reward ``Q* = γ^k``: in log space a push more to go costs ``log γ`` at every depth, where in Q
+    it costs a gap that shrinks as γ^k — and the actor, which climbs the critic's gradient in the action,
+    gets a gradient of the same size far from the goal as next to it.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> estimator = LogValueTD0(gamma=0.5, log_floor=-10.0)
+        >>> estimator.set_keys(value="state_action_value")
+        >>> td = TensorDict({"next": {"reward": torch.tensor([[0.0], [1.0]]), "done": torch.zeros(2, 1, dtype=torch.bool),
+        ...                           "terminated": torch.tensor([[False], [True]]),
+        ...                           "state_action_value": torch.tensor([[0.0], [-3.0]])}}, [2])
+        >>> estimator.value_estimate(td).squeeze(-1).exp()  # 0.5 * e^0, and the goal's reward alone
+        tensor([0.5000, 1.0000])
+    """
+
+    def __init__(self, gamma: float, log_floor: float, log_ceiling: float = 0.0):
+        super().__init__(gamma=gamma, value_network=None)
+        if not 0.0 < gamma < 1.0 or not log_floor < log_ceiling:
+            raise ValueError(f"gamma must be in (0, 1) and log_floor < log_ceiling, got {gamma}, {log_floor}, "
+                             f"{log_ceiling}")
+        self.log_gamma, self.log_floor, self.log_ceiling = float(gamma), float(log_floor), float(log_ceiling)
+
+    def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs) -> torch.Tensor:
+        if next_value is None:
+            next_value = self._next_value(tensordict, target_params, kwargs=kwargs)
+        reward = tensordict.get(("next", self.tensor_keys.reward))
+        alive = ~tensordict.get(("next", self.tensor_keys.terminated))
+        return log_value_target(reward, alive, next_value, self.log_gamma, self.log_floor, self.log_ceiling)
 
 
 @dataclass
@@ -86,7 +128,7 @@ class TD3Agent:
 
 def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256), exploration_sigma: float = 0.1,
              policy_noise: float = 0.2, noise_clip: float = 0.5, tau: float = 0.005, bc_weight: float = 0.0,
-             architecture: str = "mlp") -> TD3Agent:
+             architecture: str = "mlp", value_transform: str = "none", floor_pushes: int = 0) -> TD3Agent:
     """A TD3 agent for a continuous-action env; exploration adds Gaussian noise and stays in the action box.
 
     ``bc_weight`` > 0 adds TD3+BC's behaviour-cloning term (Fujimoto & Gu, 2021; α = 2.5 there) on the
@@ -94,7 +136,8 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     0 is plain TD3, the paper's. ``architecture``: ``"mlp"`` (the paper's: MLPs of ``num_cells`` over the
     flat observation and action) or ``"objects"`` (:class:`~rtg.algos.networks.ObjectActor` and
     :class:`~rtg.algos.networks.ObjectCritic` of width ``num_cells[0]``: pushes proposed by, and valued
-    from, each object).
+    from, each object). ``value_transform``: ``"none"`` (the paper's TD3) or ``"log"`` (the critics learn
+    log Q, :class:`LogValueTD0`, starting at the floor ``floor_pushes · log γ``; 0: the env's horizon).
 
     Example:
         >>> import rtg
@@ -109,6 +152,10 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
         raise ValueError(f"bc_weight must be >= 0, got {bc_weight!r}")
     if architecture not in TD3_ARCHITECTURES:
         raise ValueError(f"architecture must be one of {TD3_ARCHITECTURES}, got {architecture!r}")
+    if value_transform not in TD3_VALUE_TRANSFORMS:
+        raise ValueError(f"value_transform must be one of {TD3_VALUE_TRANSFORMS}, got {value_transform!r}")
+    if floor_pushes < 0 or (floor_pushes and value_transform != "log"):
+        raise ValueError(f"floor_pushes must be >= 0 and is for value_transform='log' only, got {floor_pushes}")
     spec = env.action_spec_unbatched
     obs, act = env.task.observation_size, spec.shape[-1]
     if architecture == "objects":
@@ -123,9 +170,19 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
             TanhModule(in_keys=["param"], out_keys=["action"], spec=spec))
         qvalue = ValueOperator(MLP(in_features=obs + act, out_features=1, num_cells=list(num_cells)),
                                in_keys=["observation", "action"])
+    if value_transform == "log":
+        floor = (floor_pushes or env.horizon) * math.log(gamma)
+        start_at_floor(qvalue, floor)
     loss = TD3Loss(actor, qvalue, action_spec=spec, num_qvalue_nets=2, policy_noise=policy_noise,
                    noise_clip=noise_clip, loss_function="l2", delay_actor=True, delay_qvalue=True)
     loss.make_value_estimator(gamma=gamma)
+    if value_transform == "log":
+        estimator = LogValueTD0(gamma, floor)
+        estimator.set_keys(**{k: getattr(loss.value_estimator.tensor_keys, k)
+                              for k in ("value", "reward", "done", "terminated")})
+        # (the property's setter, called as such: ``loss.value_estimator = ...`` would register a submodule of
+        # that name through nn.Module.__setattr__, which the property never reads)
+        LossModule.value_estimator.fset(loss, estimator)
     scale = float((spec.space.high - spec.space.low).mean() / 2)
     exploration = AdditiveGaussianModule(spec=spec, sigma_init=exploration_sigma * scale,
                                          sigma_end=exploration_sigma * scale)

@@ -165,7 +165,9 @@ def test_presets_fill_the_learner_options_left_open_and_a_saved_run_is_compared_
     assert learner(recipe.Config(algo="dqn")) == ("none", "objects", "32")  # (log Q needs Double DQN)
     assert learner(recipe.Config(preset="paper")) == ("none", "mlp", "512,512,128")  # Table 2
     assert learner(recipe.Config(hidden="64")) == ("log", "objects", "64")  # a flag overrides its preset
-    assert learner(recipe.Config(algo="td3")) == learner(recipe.Config(method="cql")) == ("none", "mlp", "512,512,128")
+    assert learner(recipe.Config(method="cql")) == learner(recipe.Config(preset="paper", algo="td3")) == (
+        "none", "mlp", "512,512,128")
+    assert learner(recipe.Config(algo="td3")) == ("log", "objects", "64")  # log-Q critics, object actor and critic
     with pytest.raises(ValueError, match="--preset must be one of"):
         recipe.Config(preset="fast")
     # a run saved before presets existed (explicit learner options, no preset) is the same run as its preset's

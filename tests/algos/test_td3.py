@@ -1,0 +1,79 @@
+"""TD3 with log-value critics: the target against one computed by hand from the twin target critics."""
+
+import math
+
+import pytest
+import torch
+
+import rtg
+from rtg.algos import make_td3
+
+KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
+        ("next", "terminated"))
+
+
+def _batch(env, agent, rows: int = 64):
+    with torch.no_grad():
+        td = agent.policy(env.reset())
+    batch = env.step(td).select(*KEYS)
+    batch["next", "reward"][: rows // 4] = 1.0  # some rows rewarded, a few of those terminal
+    batch["next", "terminated"][: rows // 8] = True
+    return batch
+
+
+@pytest.mark.parametrize("architecture", ["objects", "mlp"])
+def test_log_critics_learn_toward_the_log_of_the_twin_minimum_target(architecture):
+    env = rtg.make_env("gathering", num_envs=64, seed=0, action_mode="continuous")
+    torch.manual_seed(0)
+    gamma = 0.8
+    agent = make_td3(env, gamma, 1e-3, num_cells=(16,), architecture=architecture, value_transform="log",
+                     policy_noise=0.0)  # (no target smoothing noise: the reference below is deterministic)
+    batch = _batch(env, agent)
+    for _ in range(5):  # move the online networks away from their targets
+        agent.update(batch.clone())
+    loss = agent.loss
+    _, meta = loss.value_loss(batch.clone())
+
+    nxt = batch["next"].select("observation").clone()
+    with torch.no_grad():
+        with loss.target_actor_network_params.to_module(loss.actor_network):
+            action = loss.actor_network(nxt)["action"]
+        twins = []
+        for params in loss.target_qvalue_network_params.unbind(0):
+            with params.to_module(loss.qvalue_network):
+                twins.append(loss.qvalue_network(nxt.set("action", action).clone())["state_action_value"])
+    u_next = torch.minimum(*twins).reshape(-1)
+    floor = env.horizon * math.log(gamma)
+    alive = ~batch["next", "terminated"].reshape(-1)
+    q = batch["next", "reward"].reshape(-1) + gamma * alive * u_next.exp()
+    expected = q.clamp_min(math.exp(floor)).log().clamp_max(0.0)
+    torch.testing.assert_close(meta["target_value"].reshape(-1), expected, rtol=1e-5, atol=1e-5)
+    assert (expected <= 0).all() and (expected >= floor - 1e-6).all()
+    assert torch.allclose(expected[: 64 // 8], torch.zeros(64 // 8))  # a terminal success is worth exactly 1
+
+
+def test_log_critics_start_at_the_floor_and_fit_a_terminal_success():
+    env = rtg.make_env("gathering", num_envs=64, seed=0, action_mode="continuous")
+    torch.manual_seed(0)
+    agent = make_td3(env, 0.8, 1e-2, num_cells=(16,), architecture="objects", value_transform="log")
+    batch = _batch(env, agent)
+    batch["next", "reward"][:] = 1.0
+    batch["next", "terminated"][:] = True
+    loss = agent.loss
+    with loss.qvalue_network_params[0].to_module(loss.qvalue_network):
+        start = loss.qvalue_network(batch.select("observation", "action").clone())["state_action_value"]
+    floor = env.horizon * math.log(0.8)
+    assert float(start.mean()) == pytest.approx(floor, abs=1.0)  # pessimistic, as Q = 0 is
+    for _ in range(100):
+        agent.update(batch.clone())
+    with loss.qvalue_network_params[0].to_module(loss.qvalue_network):
+        fitted = loss.qvalue_network(batch.select("observation", "action").clone())["state_action_value"]
+    assert float(fitted.mean()) == pytest.approx(0.0, abs=0.25)  # log 1, from the floor at -13.4
+
+
+def test_make_td3_names_a_bad_value_transform_or_floor():
+    env = rtg.make_env("gathering", num_envs=2, seed=0, action_mode="continuous")
+    with pytest.raises(ValueError, match="value_transform must be one of"):
+        make_td3(env, 0.8, value_transform="sqrt")
+    with pytest.raises(ValueError, match="floor_pushes"):
+        make_td3(env, 0.8, floor_pushes=5)
