@@ -15,7 +15,13 @@ For a checkpoint of ``recipes/train.py`` (DQN / DDQN, a task with one goal disc 
 3. the Bellman residual on the RTG dataset per reverse depth: mean Q(s, a) and the RMS of
    Q(s, a) − (r + γ (1 − terminated) Q_target(s', argmax_a' Q(s', a'))), absolute and relative.
 
-Prints the three tables and writes ``diagnosis.json`` next to the checkpoint.
+For a TD3 checkpoint (continuous pushes) it asks where the actor fails instead: its greedy episodes
+from the evaluation states (success, and how many of its pushes move an object at all), then from
+RTG states a known number of pushes from the goal (``rtg.search.pushes_to_goal`` of genuine rows,
+up to ``--probe-states`` per count), and what its first critic prefers there: ``Q(s, π(s))`` against ``Q(s, a_data)``,
+the push that reaches the goal along the chain.
+
+Prints the tables and writes ``diagnosis.json`` next to the checkpoint.
 """
 
 from __future__ import annotations
@@ -29,8 +35,10 @@ import torch
 from tensordict import TensorDict
 
 import rtg
-from rtg.algos import TABLE2_GAMMA, LogValueDQNLoss, home_directions, make_dqn
-from rtg.search import load_dataset
+from rtg.algos import TABLE2_GAMMA, LogValueDQNLoss, home_directions, make_dqn, make_td3
+from rtg.search import load_dataset, pushes_to_goal
+
+PUSH_COUNTS = (1, 2, 4, 8, 16)  # TD3: the RTG states probed, by pushes to the goal along their chain
 
 
 def q_values(agent, observation: torch.Tensor, target: bool = False) -> torch.Tensor:
@@ -97,6 +105,75 @@ def bellman_residual(agent, data: TensorDict, gamma: float) -> list[dict]:
     return rows
 
 
+def actor_episodes(env, agent, states: torch.Tensor) -> dict:
+    """The TD3 actor's greedy episodes from ``states``: success, pushes taken, and the share of them that
+    moved an object (a push that touches nothing leaves the state as it was)."""
+    td = env.reset(TensorDict({"state": states}, [env.num_envs]), set_state=True)
+    alive, success = torch.ones(env.num_envs, dtype=torch.bool), torch.zeros(env.num_envs, dtype=torch.bool)
+    pushes = moved = 0
+    for _ in range(env.horizon):
+        td = agent.greedy(td)
+        nxt = env.step(td)["next"]
+        change = (nxt["state"][:, 1:] - td["state"][:, 1:]).abs().flatten(1).amax(-1) > 1e-9
+        pushes, moved = pushes + int(alive.sum()), moved + int((change & alive).sum())
+        success |= alive & (nxt["reward"][:, 0] > 0)
+        alive &= ~nxt["done"][:, 0]
+        td = nxt
+        if not alive.any():
+            break
+    return {"episodes": env.num_envs, "success_rate": float(success.double().mean()), "pushes": pushes,
+            "pushes_moving_an_object": moved / max(pushes, 1)}
+
+
+def critic_preference(agent, data: TensorDict) -> dict:
+    """The first critic on ``data``'s rows: mean Q of the data's push and of the actor's, and how often
+    it rates the actor's higher (Q is exp of the output for log-value critics)."""
+    loss = agent.loss
+    actor_action = agent.greedy(data.select("observation").clone())["action"]
+    with loss.qvalue_network_params[0].to_module(loss.qvalue_network):
+        value = {name: loss.qvalue_network(TensorDict({"observation": data["observation"], "action": a},
+                                                      data.batch_size))["state_action_value"][:, 0]
+                 for name, a in (("data", data["action"]), ("actor", actor_action))}
+    if agent.log_values:
+        value = {k: v.exp() for k, v in value.items()}
+    return {"q_data": float(value["data"].mean()), "q_actor": float(value["actor"].mean()),
+            "actor_rated_higher": float((value["actor"] > value["data"]).double().mean())}
+
+
+def diagnose_td3(args, ckpt: dict, gamma: float) -> dict:
+    cfg, task = ckpt["config"], ckpt["config"]["task"]
+    make = lambda n: rtg.make_env(task, num_envs=n, seed=cfg["eval_seed"], action_mode="continuous")  # noqa: E731
+    env = make(cfg["eval_episodes"])
+    agent = make_td3(env, gamma, cfg["lr"], num_cells=[int(h) for h in cfg["hidden"].split(",")],
+                     bc_weight=cfg.get("bc_weight", 0.0), architecture=cfg.get("network", "mlp"),
+                     value_transform=cfg.get("value_transform", "none"), floor_pushes=cfg.get("floor_pushes", 0))
+    agent.load_state_dict(ckpt["agent"])
+    gen = torch.Generator().manual_seed(cfg["eval_seed"])
+    report = {"checkpoint": str(args.checkpoint), "budget": ckpt["budget"],
+              "p(s0)": actor_episodes(env, agent, env.task.sample_initial_states(cfg["eval_episodes"], gen))}
+    data = load_dataset(cfg["dataset"] or f"data/{task}-continuous", task, "continuous")
+    gen = torch.Generator().manual_seed(args.seed)
+    genuine = data["genuine"].nonzero().squeeze(-1)  # (a chain reaches the goal only through genuine links)
+    sample = genuine[torch.randperm(len(genuine), generator=gen)[:20 * args.probe_states]]
+    pushes = pushes_to_goal(env, data, rows=sample)
+    print(f"{'start states':>24} {'n':>5} {'success':>8} {'pushes moving':>14} {'Q data':>8} {'Q actor':>8} "
+          f"{'actor rated higher':>19}")
+    rows = [("p(s0)", report["p(s0)"], {})]
+    for k in PUSH_COUNTS:
+        picked = sample[pushes == k][:args.probe_states]
+        if not len(picked):
+            continue
+        episodes = actor_episodes(make(len(picked)), agent, data["state"][picked])
+        critic = critic_preference(agent, data[picked])
+        report[f"{k} pushes from the goal"] = episodes | critic
+        rows.append((f"RTG, {k} pushes from goal", episodes, critic))
+    for name, ep, critic in rows:
+        print(f"{name:>24} {ep['episodes']:>5} {ep['success_rate']:>8.1%} {ep['pushes_moving_an_object']:>14.1%} "
+              + (f"{critic['q_data']:>8.4f} {critic['q_actor']:>8.4f} {critic['actor_rated_higher']:>19.1%}"
+                 if critic else ""))
+    return report
+
+
 @torch.no_grad()
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -106,10 +183,13 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     ckpt = torch.load(args.checkpoint, weights_only=False)
     cfg = ckpt["config"]
-    if cfg["algo"] not in ("dqn", "ddqn"):
-        parser.error(f"{args.checkpoint} is a {cfg['algo']} run; the diagnosis reads DQN / DDQN checkpoints")
     task = cfg["task"]
     gamma = cfg["gamma"] if cfg["gamma"] not in (None, -1.0) else TABLE2_GAMMA[task]  # (-1.0: an older run's)
+    out = args.checkpoint.parent / "diagnosis.json"
+    if cfg["algo"] == "td3":
+        out.write_text(json.dumps(diagnose_td3(args, ckpt, gamma), indent=2))
+        print(f"wrote {out}")
+        return
     extra = {"terminate_outside": cfg.get("terminate_outside", False)}
     env = rtg.make_env(task, num_envs=cfg["eval_episodes"], seed=cfg["eval_seed"], **extra)
     agent = make_dqn(env, gamma, num_cells=[int(h) for h in cfg["hidden"].split(",")],
@@ -139,7 +219,6 @@ def main(argv: list[str] | None = None) -> None:
     for r in report["bellman"]:
         print(f"{r['depth']:>5} {r['transitions']:>6} {r['mean_q']:>8.4f} {r['rms_residual']:>13.4f} "
               f"{r['relative_rms_residual']:>9.1%}")
-    out = args.checkpoint.parent / "diagnosis.json"
     out.write_text(json.dumps(report, indent=2))
     print(f"wrote {out}")
     if math.isnan(probe["p(s0)"]):

@@ -112,10 +112,14 @@ class ObjectActor(nn.Module):
     ``(..., 4)`` actions ``(x, y, Δx, Δy)`` in the action box.
 
     Each object proposes, with weights shared by all objects (as :class:`ObjectQNetwork`), a start
-    within ``reach`` of its own centre and a displacement; a softmax over the objects' scores blends
-    the proposals. A flat MLP must learn where the objects are before its pushes touch anything
-    (a uniform continuous push moves an object on 11 % of Gathering's steps); this one starts near
-    an object from the first update.
+    within ``reach`` of its own centre, a displacement and a score; the push is the proposal of the
+    object that scores highest. The choice is straight-through: its gradient reaches the scores as if
+    the proposals were blended by a softmax over them, while the push itself is always one object's
+    (a blend starts between objects, where a push touches nothing: measured, a trained blend put
+    ArtManip pushes a median 1.1 from the nearest link's centre, against 0.57 for the RTG data's).
+    A flat MLP must learn where the objects are before its pushes touch anything (a uniform
+    continuous push moves an object on 11 % of Gathering's steps); this one starts near an object
+    from the first update.
 
     Args:
         num_objects: N.
@@ -142,7 +146,9 @@ class ObjectActor(nn.Module):
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         out = self.scene.output(self.scene.hidden(observation)).unflatten(-1, (self.scene.num_objects, 5))
-        weight = torch.softmax(out[..., 0], -1).unsqueeze(-1)
+        soft = torch.softmax(out[..., 0], -1)
+        hard = F.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
+        weight = (hard + soft - soft.detach()).unsqueeze(-1)  # one-hot forward, the softmax's gradient backward
         centre = observation.unflatten(-1, (self.scene.num_objects, self.scene.features))[..., :2]
         start = (weight * (centre + self.reach * torch.tanh(out[..., 1:3]))).sum(-2)
         displacement = self.stride * (weight * torch.tanh(out[..., 3:5])).sum(-2)

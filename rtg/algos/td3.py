@@ -85,6 +85,11 @@ class TD3Agent:
     def greedy(self) -> TensorDictSequential:
         return self.actor
 
+    @property
+    def log_values(self) -> bool:
+        """Whether the critics output log Q (:class:`LogValueTD0`) rather than Q."""
+        return isinstance(self.loss.value_estimator, LogValueTD0)
+
     def update(self, batch: TensorDict) -> float:
         """One critic step (and every ``actor_delay``-th an actor step and target update); writes
         ``batch["td_error"]`` (|δ|, the larger of the two critics) for priorities."""

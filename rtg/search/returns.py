@@ -22,7 +22,8 @@ __all__ = ["pushes_to_goal", "return_lower_bound"]
 
 
 @torch.no_grad()
-def pushes_to_goal(env: PushEnv, data: TensorDict, chunk: int = 8192, progress: bool = False) -> torch.Tensor:
+def pushes_to_goal(env: PushEnv, data: TensorDict, chunk: int = 8192, progress: bool = False,
+                   rows: torch.Tensor | None = None) -> torch.Tensor:
     """``(n,)`` int64: pushes from ``data["state"]`` to the goal along each transition's chain, or -1.
 
     Row i's own push comes first (1 when its next state is rewarded); then the pushes of
@@ -30,10 +31,13 @@ def pushes_to_goal(env: PushEnv, data: TensorDict, chunk: int = 8192, progress: 
     ``env.dynamics`` until the task's reward fires (the count so far) or the chain ends (-1).
 
     Args:
-        env: a discrete-action env of the dataset's task (only its dynamics and task are used).
+        env: an env of the dataset's task (only its dynamics and task are used); the actions are replayed as
+            their dtype says (an index: discrete; floats: the continuous push).
         data: transitions with ``state``, ``action``, ``parent``, ``("next", "state")``, ``("next", "reward")``.
         chunk: states stepped per batched dynamics call.
         progress: show a progress bar over chain steps.
+        rows: only these rows' chains (indices into ``data``; their ancestors are read from all of it);
+            the result then has one entry per row given.
 
     Example:
         >>> import torch, rtg
@@ -46,14 +50,13 @@ def pushes_to_goal(env: PushEnv, data: TensorDict, chunk: int = 8192, progress: 
         >>> bool(((k == 1) == (data["next", "reward"][:, 0] > 0)).all())
         True
     """
-    if env.action_mode != "discrete":
-        raise ValueError("pushes_to_goal replays discrete pushes; env.action_mode must be 'discrete'")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     parent, action = data["parent"], data["action"]
-    pushes = torch.where(data["next", "reward"].reshape(-1) > 0, 1, -1)
-    state = data["next", "state"].clone()
-    ancestor = parent.clone()
+    rows = torch.arange(data.batch_size[0]) if rows is None else rows
+    pushes = torch.where(data["next", "reward"].reshape(-1)[rows] > 0, 1, -1)
+    state = data["next", "state"][rows].clone()
+    ancestor = parent[rows].clone()
     count = 1
     bar = tqdm(desc="replaying RTG chains", unit="push", disable=not progress)
     while True:
@@ -61,11 +64,11 @@ def pushes_to_goal(env: PushEnv, data: TensorDict, chunk: int = 8192, progress: 
         if not len(active):
             break
         count += 1
-        for rows in active.split(chunk):
-            out = env.dynamics.discrete(state[rows], *decode_discrete(action[ancestor[rows]], env.task.num_objects))
-            state[rows] = out.state
-            pushes[rows[env.task.reward(out.state)]] = count
-            ancestor[rows] = parent[ancestor[rows]]
+        for part in active.split(chunk):
+            out = _push(env, state[part], action[ancestor[part]])
+            state[part] = out.state
+            pushes[part[env.task.reward(out.state)]] = count
+            ancestor[part] = parent[ancestor[part]]
         bar.update(1)
     bar.close()
     return pushes
@@ -76,3 +79,11 @@ def return_lower_bound(pushes: torch.Tensor, gamma: float) -> torch.Tensor:
     if not 0.0 < gamma < 1.0:
         raise ValueError(f"gamma must be in (0, 1), got {gamma}")
     return torch.where(pushes > 0, gamma ** (pushes.clamp_min(1) - 1).double(), 0.0).float()
+
+
+def _push(env: PushEnv, state: torch.Tensor, action: torch.Tensor):
+    """``env.dynamics``' push of ``action`` from ``state``: a discrete action's index, or a continuous
+    ``(x, y, Δx, Δy)``."""
+    if action.dtype.is_floating_point:
+        return env.dynamics.continuous(state, action[:, :2].double(), action[:, 2:].double())
+    return env.dynamics.discrete(state, *decode_discrete(action, env.task.num_objects))

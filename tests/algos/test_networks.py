@@ -90,6 +90,16 @@ def test_object_actor_stays_in_the_action_box_and_aims_at_its_objects():
     obs = torch.cat([torch.rand(64, 2) * 2 - 1, torch.zeros(64, 2)], -1)  # one object well inside
     start = alone(obs)[:, :2]
     assert ((start - obs[:, :2]).abs() <= 1.5).all()  # within reach of the object, per coordinate
+    # with several objects the push is one object's proposal, never a blend, and the scores still learn
+    obs = torch.rand(64, 24) * 4 - 2  # six objects inside the workspace
+    action = actor(obs)
+    out = actor.scene.output(actor.scene.hidden(obs)).unflatten(-1, (6, 5))
+    proposals = (obs.view(64, 6, 4)[..., :2] + 1.5 * torch.tanh(out[..., 1:3])).clamp(-3.0, 3.0)
+    best = out[..., 0].argmax(-1)
+    assert torch.allclose(action[:, :2], proposals[torch.arange(64), best])  # the top-scoring object's start
+    assert torch.allclose(action[:, 2:], 2.0 * torch.tanh(out[torch.arange(64), best, 3:5]))  # and push
+    action.sum().backward()
+    assert actor.scene.head[-1].weight.grad[0].abs().sum() > 0  # (row 0 of the last layer: the scores)
 
 
 def test_object_td3_updates_its_actor_and_critic_and_fits_a_batch():

@@ -61,6 +61,8 @@ def test_a_continuous_search_stores_sampled_pushes_that_env_step_replays_exactly
     again = beam_search(env, goals, targets, breadth=2, depth=1, candidates=24,
                         generator=torch.Generator().manual_seed(1))
     assert (again == data[data["depth"] == 1]).all()  # seeded: the same candidates, the same transitions
+    pushes = pushes_to_goal(env, data)  # the continuous pushes replayed along the chains
+    assert torch.equal(pushes, _replayed_pushes(data, "continuous")) and (pushes > 1).any()
 
 
 def test_sampled_pushes_follow_their_distribution_and_bad_travel_is_named():
@@ -97,22 +99,31 @@ def test_kept_ranks_never_get_worse_and_chains_hold(search):
     assert torch.allclose(gap, data["gap"][good].to(gap))
 
 
-def test_pushes_to_goal_is_what_replaying_the_chain_through_env_step_gives(search):
-    env, *_, data, _ = search
-    pushes = pushes_to_goal(env, data, chunk=37)  # (a chunk that splits the rows unevenly)
+def _replayed_pushes(data, action_mode: str = "discrete") -> torch.Tensor:
+    """Pushes to the goal of each row, by stepping its own push, then its ancestors', through ``env.step``."""
     n = data.batch_size[0]
-    stepper = rtg.make_env("gathering", num_envs=n, seed=0)
+    stepper = rtg.make_env("gathering", num_envs=n, seed=0, action_mode=action_mode)
     td = stepper.reset(TensorDict({"state": data["state"]}, [n]), set_state=True)
     row, expected = torch.arange(n), torch.full((n,), -1)
-    for k in range(1, int(data["depth"].max()) + 2):  # each row's own push, then its ancestors' pushes
+    for k in range(1, int(data["depth"].max()) + 2):
         going = (expected < 0) & (row >= 0)
-        td["action"] = torch.where(going, data["action"][row.clamp_min(0)], 0)
+        action = data["action"][row.clamp_min(0)]
+        td["action"] = torch.where(going.view(-1, *[1] * (action.dim() - 1)), action, 0)
         nxt = stepper.step(td)["next"]
         expected[going & nxt["reward"][:, 0].bool()] = k
         row = torch.where(going, data["parent"][row.clamp_min(0)], -1)
         td = stepper.reset(TensorDict({"state": torch.where(going[:, None, None], nxt["state"], td["state"])}, [n]),
                            set_state=True)
+    return expected
+
+
+def test_pushes_to_goal_is_what_replaying_the_chain_through_env_step_gives(search):
+    env, *_, data, _ = search
+    pushes = pushes_to_goal(env, data, chunk=37)  # (a chunk that splits the rows unevenly)
+    expected = _replayed_pushes(data)
     assert torch.equal(pushes, expected)
+    some = torch.tensor([int(data.batch_size[0]) - 1, 0, 5])
+    assert torch.equal(pushes_to_goal(env, data, rows=some), expected[some])  # only some rows' chains
     assert (pushes == 1).sum() == data["next", "reward"].sum() and (pushes > 1).any() and (pushes < 0).any()
     bound = return_lower_bound(pushes, 0.8)
     assert torch.allclose(bound, torch.where(pushes > 0, 0.8 ** (pushes - 1.0), 0.0))
