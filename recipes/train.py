@@ -30,9 +30,9 @@ options; killed at any moment, a resumed run gives the uninterrupted run's metri
 native bf16 units (:func:`rtg.machine.choose_precision`); the log says which and why.
 ``--preset`` picks the learner of DQN / Double DQN and TD3: ``best`` (the default), the learner the
 results support (log Q with the object network of width 32, ``results/README.md``; for TD3 log-Q
-critics with the object actor and critic of width 64), or ``paper``, Table 2's (the MLP
-[512, 512, 128] and the TD loss); ``--value-transform``, ``--network`` and ``--hidden`` override it
-one by one. Every other default is the paper's value where it gives one.
+critics with the object actor and critic of width 64 at TD3's learning rate 3e-4), or ``paper``,
+Table 2's (the MLP [512, 512, 128], the TD loss, learning rate 5e-5); ``--value-transform``,
+``--network``, ``--hidden`` and ``--lr`` override it one by one. Every other default is the paper's value where it gives one.
 ``--overlap`` steps the envs on a thread of their own while the learner takes its gradient steps
 (two cores at work instead of one after the other; those steps then sample the replay without the
 env step in flight, :func:`env_thread`).
@@ -75,13 +75,15 @@ DOMAIN_RANDOMIZATION = {"gathering": 0.5, "sorting": 1.0, "artmanip": 0.5}  # Ap
 # what the run.json of runs made before None meant "the task's default" hold for it
 LEGACY_DEFAULTS = {"gamma": -1.0, "domain_randomization": -1.0, "dataset": ""}
 ALGOS = ("dqn", "ddqn", "td3")
-PAPER_LEARNER = {"value_transform": "none", "network": "mlp", "hidden": "512,512,128"}  # Table 2
+PAPER_LEARNER = {"value_transform": "none", "network": "mlp", "hidden": "512,512,128", "lr": 5e-5}  # Table 2
 # the learner of each --preset, per algorithm (log Q needs Double DQN or TD3's twin critics; TD3: the object
 # actor and critic); BC and CQL have the paper's MLP
 PRESETS = {
-    "best": {"ddqn": {"value_transform": "log", "network": "objects", "hidden": "32"},
-             "dqn": {"value_transform": "none", "network": "objects", "hidden": "32"},
-             "td3": {"value_transform": "log", "network": "objects", "hidden": "64"}},
+    "best": {"ddqn": {"value_transform": "log", "network": "objects", "hidden": "32", "lr": 5e-5},
+             "dqn": {"value_transform": "none", "network": "objects", "hidden": "32", "lr": 5e-5},
+             # (TD3's own learning rate, Fujimoto et al.: at Table 2's 5e-5 its critic had fitted the RTG
+             # data's terminal pushes to Q 0.24 of 1 after 6k steps)
+             "td3": {"value_transform": "log", "network": "objects", "hidden": "64", "lr": 3e-4}},
     "paper": {"ddqn": PAPER_LEARNER, "dqn": PAPER_LEARNER, "td3": PAPER_LEARNER},
 }
 
@@ -144,7 +146,7 @@ class Config:
     num_envs: int = 32  # (not in the paper) envs stepped at once; 4x fewer calls than 8 for the same interactions
     simulator: str = "native"  # the env's physics: "native" (rtg.sim) | "box2d" (the twin; the RTG data stays native)
     gamma: float | None = None  # None: Table 2's value for the task
-    lr: float = 5e-5
+    lr: float | None = None  # None: the preset's (Table 2's 5e-5; 3e-4 for the best TD3)
     batch_size: int = 512
     buffer_size: int = 1_500_000
     train_frequency: int = 4  # env interactions per gradient step
@@ -155,7 +157,7 @@ class Config:
     target_update_interval: int = 2_500  # gradient steps (10k interactions)
     loss: str = "l2"  # "l2" | "smooth_l1" (DQN / DDQN TD loss)
     max_grad_norm: float = 0.0  # > 0: clip the gradient norm (DQN / DDQN)
-    preset: str = "best"  # the Q learner: "best" | "paper" (PRESETS; the three options below override it)
+    preset: str = "best"  # the learner: "best" | "paper" (PRESETS; --value-transform, --network, --hidden, --lr override it)
     value_transform: str | None = None  # "none" | "log": DDQN (rtg.algos.LogValueDQNLoss) or TD3's critics learn log Q; None: the preset's
     floor_pushes: int = 0  # log Q: values below gamma^floor_pushes are not told apart (0: the horizon)
     return_bound: bool = False  # RTG rows learn toward at least the return of their replayed chain (log Q only)

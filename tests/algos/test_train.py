@@ -168,6 +168,8 @@ def test_presets_fill_the_learner_options_left_open_and_a_saved_run_is_compared_
     assert learner(recipe.Config(method="cql")) == learner(recipe.Config(preset="paper", algo="td3")) == (
         "none", "mlp", "512,512,128")
     assert learner(recipe.Config(algo="td3")) == ("log", "objects", "64")  # log-Q critics, object actor and critic
+    assert recipe.Config(algo="td3").lr == 3e-4 and recipe.Config().lr == recipe.Config(preset="paper", algo="td3").lr \
+        == 5e-5 and recipe.Config(algo="td3", lr=1e-3).lr == 1e-3
     with pytest.raises(ValueError, match="--preset must be one of"):
         recipe.Config(preset="fast")
     # a run saved before presets existed (explicit learner options, no preset) is the same run as its preset's
