@@ -58,8 +58,8 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 import rtg
-from rtg.algos import (ARCHITECTURES, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, TABLE2_GAMMA, VALUE_TRANSFORMS,
-                       StartCurriculum, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql,
+from rtg.algos import (ARCHITECTURES, CHAIN_ACTION_KEY, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, TABLE2_GAMMA,
+                       VALUE_TRANSFORMS, StartCurriculum, chain_actions, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql,
                        make_dqn, make_td3, random_transitions, rcg_stages, scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.envs import PushEnv
@@ -161,6 +161,7 @@ class Config:
     value_transform: str | None = None  # "none" | "log": DDQN (rtg.algos.LogValueDQNLoss) or TD3's critics learn log Q; None: the preset's
     floor_pushes: int = 0  # log Q: values below gamma^floor_pushes are not told apart (0: the horizon)
     return_bound: bool = False  # RTG rows learn toward at least the return of their replayed chain (log Q only)
+    chain_targets: bool = False  # TD3, log Q: RTG rows back up from the better of the chain's next push and the actor's
     priority_alpha: float = 0.6  # PER exponent of both replay sides (0: uniform sampling)
     priority_beta: float = 0.4  # PER importance-weight exponent
     offline_fraction: float = 0.5
@@ -262,6 +263,9 @@ def validate(cfg: Config) -> None:
     if cfg.return_bound and not (cfg.value_transform == "log" and method.chains):
         raise ValueError(f"--return-bound needs --value-transform log and --method {methods_where('chains')} "
                          "(the RTG chains)")
+    if cfg.chain_targets and not (cfg.algo == "td3" and cfg.value_transform == "log" and method.chains):
+        raise ValueError(f"--chain-targets needs --algo td3, --value-transform log and --method "
+                         f"{methods_where('chains')} (the RTG chains)")
     if cfg.interactions < cfg.num_envs:
         raise ValueError(f"--interactions ({cfg.interactions}) must be >= --num-envs ({cfg.num_envs})")
     if cfg.interactions <= cfg.learning_starts:
@@ -358,9 +362,11 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
             data = random_transitions(cfg.task, data.batch_size[0], seed=cfg.seed, action_mode=mode)
         elif method.data == "demonstrations":
             data = demonstrations(data)
-    replay_keys = REPLAY_KEYS + [RETURN_BOUND_KEY] * cfg.return_bound
+    replay_keys = REPLAY_KEYS + [RETURN_BOUND_KEY] * cfg.return_bound + [CHAIN_ACTION_KEY] * cfg.chain_targets
     if cfg.return_bound:
         data[RETURN_BOUND_KEY] = return_lower_bound(chain_pushes(path, env, data), gamma)
+    if cfg.chain_targets:
+        data[CHAIN_ACTION_KEY] = chain_actions(data)
     if method.replay:
         offline = prioritized_buffer(data.batch_size[0], data=data.select(*replay_keys), seed=cfg.seed + 1, **per)
         offline_fraction = cfg.offline_fraction if method.interacts else 1.0
@@ -375,7 +381,8 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
     hidden = [int(h) for h in cfg.hidden.split(",")]
     if cfg.algo == "td3":
         agent = make_td3(env, gamma, cfg.lr, num_cells=hidden, bc_weight=cfg.bc_weight, architecture=cfg.network,
-                         value_transform=cfg.value_transform, floor_pushes=cfg.floor_pushes)
+                         value_transform=cfg.value_transform, floor_pushes=cfg.floor_pushes,
+                         chain_targets=cfg.chain_targets)
     elif cfg.method == "bc":
         agent = make_bc(env, cfg.lr, num_cells=hidden)
     elif cfg.method == "cql":
@@ -427,6 +434,8 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
         stored = out.select(*REPLAY_KEYS)
         if cfg.return_bound:  # (no return known for the agent's own rows)
             stored[RETURN_BOUND_KEY] = torch.zeros(cfg.num_envs)
+        if cfg.chain_targets:  # (nor a chain)
+            stored[CHAIN_ACTION_KEY] = torch.full_like(stored["action"], float("nan"))
         rb.extend(stored)
         agent.exploration.step(cfg.num_envs)
         if curriculum is not None:

@@ -22,10 +22,31 @@ from rtg.algos.q_step import log_value_target, start_at_floor
 from rtg.data.mixed import OFFLINE, SIDE_KEY
 from rtg.envs.push_env import PushEnv
 
-__all__ = ["TD3_ARCHITECTURES", "TD3_VALUE_TRANSFORMS", "LogValueTD0", "TD3Agent", "make_td3"]
+__all__ = ["CHAIN_ACTION_KEY", "TD3_ARCHITECTURES", "TD3_VALUE_TRANSFORMS", "LogValueTD0", "TD3Agent", "chain_actions",
+           "make_td3"]
 
 TD3_ARCHITECTURES = ("mlp", "objects")
 TD3_VALUE_TRANSFORMS = ("none", "log")
+CHAIN_ACTION_KEY = ("next", "chain_action")  # the push an RTG chain takes next, from the row's next state (NaN: none)
+CHAIN_VALUE_KEY = ("next", "chain_value")  # the target critics' value of that push (-inf: none)
+
+
+def chain_actions(data: TensorDict) -> torch.Tensor:
+    """``(n, 4)``: for each row of an RTG dataset, the action of its ``parent`` row, the push its chain takes
+    next from the row's next state; NaN for the rows without a parent.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> data = TensorDict({"action": torch.arange(8.0).view(2, 4), "parent": torch.tensor([-1, 0])}, [2])
+        >>> chain_actions(data)
+        tensor([[nan, nan, nan, nan],
+                [0., 1., 2., 3.]])
+    """
+    parent = data["parent"]
+    out = torch.full_like(data["action"], float("nan"))
+    out[parent >= 0] = data["action"][parent[parent >= 0]]
+    return out
 
 
 class LogValueTD0(TD0Estimator):
@@ -36,7 +57,10 @@ class LogValueTD0(TD0Estimator):
     target actor's smoothed action, so the twin minimum and the smoothing are TD3's own. Under a sparse
     0/1 reward ``Q* = γ^k``: in log space a push more to go costs ``log γ`` at every depth, where in Q
     it costs a gap that shrinks as γ^k — and the actor, which climbs the critic's gradient in the action,
-    gets a gradient of the same size far from the goal as next to it.
+    gets a gradient of the same size far from the goal as next to it. Where the batch holds the target
+    critics' value of a second candidate next push (``("next", "chain_value")``, written by
+    :meth:`TD3Agent.update` from an RTG chain's next push), the target takes the larger of the two: a
+    max over two actions instead of one, still a Bellman optimality backup.
 
     Example:
         >>> import torch
@@ -60,6 +84,9 @@ class LogValueTD0(TD0Estimator):
     def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs) -> torch.Tensor:
         if next_value is None:
             next_value = self._next_value(tensordict, target_params, kwargs=kwargs)
+        chain = tensordict.get(CHAIN_VALUE_KEY, None)
+        if chain is not None:
+            next_value = torch.maximum(next_value, chain.reshape(next_value.shape))
         reward = tensordict.get(("next", self.tensor_keys.reward))
         alive = ~tensordict.get(("next", self.tensor_keys.terminated))
         return log_value_target(reward, alive, next_value, self.log_gamma, self.log_floor, self.log_ceiling)
@@ -67,7 +94,9 @@ class LogValueTD0(TD0Estimator):
 
 @dataclass
 class TD3Agent:
-    """Actor, twin critics, their targets and optimisers; the actor is updated every ``actor_delay`` steps."""
+    """Actor, twin critics, their targets and optimisers; the actor is updated every ``actor_delay`` steps.
+    With ``chain_targets``, rows that hold an RTG chain's next push (``("next", "chain_action")``) are
+    backed up from the better of it and the target actor's push (:class:`LogValueTD0`)."""
 
     actor: TensorDictSequential
     policy: TensorDictSequential
@@ -79,6 +108,7 @@ class TD3Agent:
     actor_delay: int = 2
     bc_weight: float = 0.0
     action_scale: torch.Tensor | None = None
+    chain_targets: bool = False
     steps: int = 0
 
     @property
@@ -93,6 +123,8 @@ class TD3Agent:
     def update(self, batch: TensorDict) -> float:
         """One critic step (and every ``actor_delay``-th an actor step and target update); writes
         ``batch["td_error"]`` (|δ|, the larger of the two critics) for priorities."""
+        if self.chain_targets and CHAIN_ACTION_KEY in batch.keys(True):
+            batch.set(CHAIN_VALUE_KEY, self._chain_values(batch))
         critic_loss, meta = self.loss.value_loss(batch)
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -109,6 +141,24 @@ class TD3Agent:
             self.actor_optimizer.step()
             self.target_update.step()
         return float(critic_loss.detach())
+
+    @torch.no_grad()
+    def _chain_values(self, batch: TensorDict) -> torch.Tensor:
+        """``(B, 1)``: the smaller target critic's value of each row's chain push from its next state, -inf
+        where the row holds none."""
+        chain = batch.get(CHAIN_ACTION_KEY)
+        known = ~chain.isnan().any(-1)
+        value = torch.full((batch.batch_size[0], 1), -math.inf)
+        if known.any():
+            qnet = self.loss.qvalue_network
+            td = TensorDict({"observation": batch["next", "observation"][known], "action": chain[known]},
+                            [int(known.sum())])
+            twins = []
+            for params in self.loss.target_qvalue_network_params.unbind(0):
+                with params.to_module(qnet):
+                    twins.append(qnet(td.clone(False))["state_action_value"])
+            value[known] = torch.stack(twins).amin(0)
+        return value
 
     def _with_behaviour_cloning(self, batch: TensorDict, actor_loss: torch.Tensor, offline: torch.Tensor
                                 ) -> torch.Tensor:
@@ -133,7 +183,8 @@ class TD3Agent:
 
 def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256), exploration_sigma: float = 0.1,
              policy_noise: float = 0.2, noise_clip: float = 0.5, tau: float = 0.005, bc_weight: float = 0.0,
-             architecture: str = "mlp", value_transform: str = "none", floor_pushes: int = 0) -> TD3Agent:
+             architecture: str = "mlp", value_transform: str = "none", floor_pushes: int = 0,
+             chain_targets: bool = False) -> TD3Agent:
     """A TD3 agent for a continuous-action env; exploration adds Gaussian noise and stays in the action box.
 
     ``bc_weight`` > 0 adds TD3+BC's behaviour-cloning term (Fujimoto & Gu, 2021; α = 2.5 there) on the
@@ -143,6 +194,8 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     :class:`~rtg.algos.networks.ObjectCritic` of width ``num_cells[0]``: pushes proposed by, and valued
     from, each object). ``value_transform``: ``"none"`` (the paper's TD3) or ``"log"`` (the critics learn
     log Q, :class:`LogValueTD0`, starting at the floor ``floor_pushes · log γ``; 0: the env's horizon).
+    ``chain_targets`` (log critics only): rows with an RTG chain's next push (``("next", "chain_action")``,
+    :func:`chain_actions`) back up from the better of it and the target actor's push (not in the paper).
 
     Example:
         >>> import rtg
@@ -161,6 +214,8 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
         raise ValueError(f"value_transform must be one of {TD3_VALUE_TRANSFORMS}, got {value_transform!r}")
     if floor_pushes < 0 or (floor_pushes and value_transform != "log"):
         raise ValueError(f"floor_pushes must be >= 0 and is for value_transform='log' only, got {floor_pushes}")
+    if chain_targets and value_transform != "log":
+        raise ValueError("chain_targets needs value_transform='log' (LogValueTD0 takes the max)")
     spec = env.action_spec_unbatched
     obs, act = env.task.observation_size, spec.shape[-1]
     if architecture == "objects":
@@ -194,5 +249,5 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     actor_opt = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr)
     critic_opt = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr)
     return TD3Agent(actor, TensorDictSequential(actor, exploration), exploration, loss, SoftUpdate(loss, tau=tau),
-                    actor_opt, critic_opt, bc_weight=float(bc_weight),
+                    actor_opt, critic_opt, bc_weight=float(bc_weight), chain_targets=bool(chain_targets),
                     action_scale=(spec.space.high - spec.space.low) / 2)

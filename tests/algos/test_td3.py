@@ -6,7 +6,9 @@ import pytest
 import torch
 
 import rtg
-from rtg.algos import make_td3
+from tensordict import TensorDict
+
+from rtg.algos import CHAIN_ACTION_KEY, chain_actions, make_td3
 
 KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
         ("next", "terminated"))
@@ -19,6 +21,20 @@ def _batch(env, agent, rows: int = 64):
     batch["next", "reward"][: rows // 4] = 1.0  # some rows rewarded, a few of those terminal
     batch["next", "terminated"][: rows // 8] = True
     return batch
+
+
+@torch.no_grad()
+def _target_values(loss, batch, action=None) -> torch.Tensor:
+    """The smaller target critic's value at the next states, of ``action`` (default: the target actor's)."""
+    nxt = batch["next"].select("observation").clone()
+    if action is None:
+        with loss.target_actor_network_params.to_module(loss.actor_network):
+            action = loss.actor_network(nxt.clone())["action"]
+    twins = []
+    for params in loss.target_qvalue_network_params.unbind(0):
+        with params.to_module(loss.qvalue_network):
+            twins.append(loss.qvalue_network(nxt.clone().set("action", action))["state_action_value"])
+    return torch.minimum(*twins).reshape(-1)
 
 
 @pytest.mark.parametrize("architecture", ["objects", "mlp"])
@@ -34,15 +50,7 @@ def test_log_critics_learn_toward_the_log_of_the_twin_minimum_target(architectur
     loss = agent.loss
     _, meta = loss.value_loss(batch.clone())
 
-    nxt = batch["next"].select("observation").clone()
-    with torch.no_grad():
-        with loss.target_actor_network_params.to_module(loss.actor_network):
-            action = loss.actor_network(nxt)["action"]
-        twins = []
-        for params in loss.target_qvalue_network_params.unbind(0):
-            with params.to_module(loss.qvalue_network):
-                twins.append(loss.qvalue_network(nxt.set("action", action).clone())["state_action_value"])
-    u_next = torch.minimum(*twins).reshape(-1)
+    u_next = _target_values(loss, batch)
     floor = env.horizon * math.log(gamma)
     alive = ~batch["next", "terminated"].reshape(-1)
     q = batch["next", "reward"].reshape(-1) + gamma * alive * u_next.exp()
@@ -77,3 +85,36 @@ def test_make_td3_names_a_bad_value_transform_or_floor():
         make_td3(env, 0.8, value_transform="sqrt")
     with pytest.raises(ValueError, match="floor_pushes"):
         make_td3(env, 0.8, floor_pushes=5)
+
+
+def test_chain_targets_back_up_from_the_better_of_the_chain_push_and_the_actors():
+    env = rtg.make_env("gathering", num_envs=64, seed=0, action_mode="continuous")
+    torch.manual_seed(0)
+    gamma = 0.8
+    agent = make_td3(env, gamma, 1e-3, num_cells=(16,), architecture="objects", value_transform="log",
+                     policy_noise=0.0, chain_targets=True)
+    batch = _batch(env, agent)
+    for _ in range(5):
+        agent.update(batch.clone())
+    chain = torch.rand(64, 4) * 4 - 2
+    chain[::3] = float("nan")  # rows without a chain push: the actor's alone
+    batch[CHAIN_ACTION_KEY] = chain
+    work = batch.clone()  # (what update does before the critic step)
+    work.set(("next", "chain_value"), agent._chain_values(work))
+    _, meta = agent.loss.value_loss(work)
+    actor, pushed = _target_values(agent.loss, batch), _target_values(agent.loss, batch, chain.nan_to_num())
+    best = torch.where(chain.isnan().any(-1), actor, torch.maximum(actor, pushed))
+    alive = ~batch["next", "terminated"].reshape(-1)
+    q = batch["next", "reward"].reshape(-1) + gamma * alive * best.exp()
+    expected = q.clamp_min(math.exp(env.horizon * math.log(gamma))).log().clamp_max(0.0)
+    torch.testing.assert_close(meta["target_value"].reshape(-1), expected, rtol=1e-5, atol=1e-5)
+    assert (pushed > actor)[~chain.isnan().any(-1)].any()  # the chain push did win somewhere
+    agent.update(batch.clone())  # and an update runs with the key
+    with pytest.raises(ValueError, match="chain_targets"):
+        make_td3(env, gamma, chain_targets=True)
+
+
+def test_chain_actions_are_each_rows_parent_push():
+    data = TensorDict({"action": torch.arange(12.0).view(3, 4), "parent": torch.tensor([-1, 0, 1])}, [3])
+    out = chain_actions(data)
+    assert out[0].isnan().all() and torch.equal(out[1:], data["action"][:2])

@@ -205,8 +205,10 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
         assert rows[-1]["grad_steps"] == (400 - 200) // 4 + 2  # every 4 interactions after learning_starts
         assert all(0.0 <= r["success_rate"] <= 1.0 for r in rows)
         assert (run / "metrics.csv").read_text().count("\n") == 3
-    objects = _run(recipe, tmp_path / "objects", "rtg", 400, tmp_path / "data-continuous", algo="td3", network="objects")
-    assert json.loads((objects / "run.json").read_text())["config"]["network"] == "objects"
+    chained = _run(recipe, tmp_path / "chained", "rtg", 400, tmp_path / "data-continuous", algo="td3", chain_targets=True)
+    assert json.loads((chained / "run.json").read_text())["config"]["chain_targets"]
+    with pytest.raises(ValueError, match="--chain-targets needs"):
+        recipe.validate(recipe.Config(algo="td3", method="vanilla", chain_targets=True))
     # sim-to-sim: the same RTG data, the agent interacting with and evaluated in the Box2D twin
     twin = _run(recipe, tmp_path / "full", "rtg", 400, tmp_path / "data", simulator="box2d", tag="t1")
     assert twin.parent.name == "rtg-ddqn-box2d-t1"
