@@ -111,47 +111,57 @@ class ObjectActor(nn.Module):
     """A TD3 actor for the continuous push that aims at objects: ``(..., 4 N)`` observations to
     ``(..., 4)`` actions ``(x, y, Δx, Δy)`` in the action box.
 
-    Each object proposes, with weights shared by all objects (as :class:`ObjectQNetwork`), a start
-    within ``reach`` of its own centre, a displacement and a score; the push is the proposal of the
-    object that scores highest. The choice is straight-through: its gradient reaches the scores as if
-    the proposals were blended by a softmax over them, while the push itself is always one object's
-    (a blend starts between objects, where a push touches nothing: measured, a trained blend put
-    ArtManip pushes a median 1.1 from the nearest link's centre, against 0.57 for the RTG data's).
-    A flat MLP must learn where the objects are before its pushes touch anything (a uniform
-    continuous push moves an object on 11 % of Gathering's steps); this one starts near an object
-    from the first update.
+    Each object proposes, with weights shared by all objects (as :class:`ObjectQNetwork`), a push at
+    itself and a score; the push is the proposal of the object that scores highest. A proposal is an
+    approach: a direction (an angle), a lateral offset within ``±clearance`` of the line through the
+    object's centre, and a length up to ``stride``; it starts ``clearance`` behind the centre along
+    that line, so it never starts inside its own object (a push that starts overlapping a body is a
+    no-op, and a start at the centre — where an offset of 0 would put it — is one: measured, such an
+    actor moved an object on 3 % of its pushes from ArtManip states one push from the goal). The
+    choice is straight-through: its gradient reaches the scores as if the proposals were blended by a
+    softmax over them, while the push itself is always one object's (a blend starts between objects,
+    where a push touches nothing). A flat MLP must learn where the objects are before its pushes touch
+    anything (a uniform continuous push moves an object on 11 % of Gathering's steps); this one aims
+    at one from the first update.
 
     Args:
         num_objects: N.
         workspace, stride: the action box: starts within ±workspace, displacements within ±stride.
-        reach: the farthest a proposed start lies from its object's centre.
+        clearance: per object (or one for all), how far from its centre its pushes start: its
+            circumradius plus the pusher's (:func:`rtg.algos.make_td3` takes it from the scene).
         width: hidden width.
         features: observation features per object (x, y first).
 
     Example:
         >>> import torch
-        >>> actor = ObjectActor(num_objects=6, workspace=3.0, stride=2.0, width=32)
+        >>> actor = ObjectActor(num_objects=6, workspace=3.0, stride=2.0, clearance=0.8, width=32)
         >>> action = actor(torch.randn(5, 24))
-        >>> action.shape, bool(action[:, 2:].abs().max() <= 2.0)
+        >>> action.shape, bool(action[:, 2:].norm(dim=-1).max() <= 2.0)
         (torch.Size([5, 4]), True)
     """
 
-    def __init__(self, num_objects: int, workspace: float, stride: float, reach: float = 1.5, width: int = 256,
+    def __init__(self, num_objects: int, workspace: float, stride: float, clearance=1.0, width: int = 256,
                  features: int = 4):
         super().__init__()
-        if not (workspace > 0 and stride > 0 and reach > 0):
-            raise ValueError(f"workspace, stride and reach must be > 0, got {workspace}, {stride}, {reach}")
-        self.scene = ObjectQNetwork(num_objects, width, features, outputs=5)  # score, start offset, displacement
-        self.workspace, self.stride, self.reach = float(workspace), float(stride), float(reach)
+        clearance = torch.as_tensor(clearance, dtype=torch.float32).expand(num_objects).clone()
+        if not (workspace > 0 and stride > 0 and bool((clearance > 0).all())):
+            raise ValueError(f"workspace, stride and clearance must be > 0, got {workspace}, {stride}, {clearance}")
+        self.scene = ObjectQNetwork(num_objects, width, features, outputs=4)  # score, angle, offset, length
+        self.workspace, self.stride = float(workspace), float(stride)
+        self.register_buffer("clearance", clearance)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        out = self.scene.output(self.scene.hidden(observation)).unflatten(-1, (self.scene.num_objects, 5))
+        out = self.scene.output(self.scene.hidden(observation)).unflatten(-1, (self.scene.num_objects, 4))
         soft = torch.softmax(out[..., 0], -1)
         hard = F.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
         weight = (hard + soft - soft.detach()).unsqueeze(-1)  # one-hot forward, the softmax's gradient backward
         centre = observation.unflatten(-1, (self.scene.num_objects, self.scene.features))[..., :2]
-        start = (weight * (centre + self.reach * torch.tanh(out[..., 1:3]))).sum(-2)
-        displacement = self.stride * (weight * torch.tanh(out[..., 3:5])).sum(-2)
+        toward = torch.stack([out[..., 1].cos(), out[..., 1].sin()], -1)  # the push direction
+        across = torch.stack([-toward[..., 1], toward[..., 0]], -1)
+        offset = (self.clearance * torch.tanh(out[..., 2])).unsqueeze(-1)
+        start = centre - self.clearance.unsqueeze(-1) * toward + offset * across
+        displacement = (self.stride * torch.sigmoid(out[..., 3])).unsqueeze(-1) * toward
+        start, displacement = (weight * start).sum(-2), (weight * displacement).sum(-2)
         return torch.cat([start.clamp(-self.workspace, self.workspace), displacement], -1)
 
 

@@ -92,6 +92,14 @@ class LogValueTD0(TD0Estimator):
         return log_value_target(reward, alive, next_value, self.log_gamma, self.log_floor, self.log_ceiling)
 
 
+def push_clearance(env: PushEnv, margin: float = 0.02) -> torch.Tensor:
+    """``(N,)``: per object, the circumradius of its polygon plus the pusher's and ``margin``: a push that
+    starts that far from the object's centre does not overlap it."""
+    tensors = env.sim.tensors
+    radius = (tensors.vertices.norm(dim=-1) * tensors.vertex_mask).amax(-1).float()
+    return radius[1:] + radius[0] + margin
+
+
 @dataclass
 class TD3Agent:
     """Actor, twin critics, their targets and optimisers; the actor is updated every ``actor_delay`` steps.
@@ -220,8 +228,9 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     obs, act = env.task.observation_size, spec.shape[-1]
     if architecture == "objects":
         n, width = env.task.num_objects, int(num_cells[0])
-        actor = TensorDictSequential(TensorDictModule(ObjectActor(n, env.workspace, env.push_stride, width=width),
-                                                      ["observation"], ["action"]))
+        actor = TensorDictSequential(TensorDictModule(
+            ObjectActor(n, env.workspace, env.push_stride, clearance=push_clearance(env), width=width),
+            ["observation"], ["action"]))
         qvalue = ValueOperator(ObjectCritic(n, width), in_keys=["observation", "action"])
     else:
         actor = TensorDictSequential(

@@ -78,28 +78,47 @@ def test_bfloat16_hidden_layers_track_float32_and_keep_float32_values(architectu
         make_dqn(env, 0.8, precision="float16")
 
 
-def test_object_actor_stays_in_the_action_box_and_aims_at_its_objects():
+def test_object_actor_stays_in_the_action_box_and_pushes_one_object_from_outside_it():
     from rtg.algos.networks import ObjectActor
 
     torch.manual_seed(0)
-    actor = ObjectActor(num_objects=6, workspace=3.0, stride=2.0, reach=1.5, width=16)
+    actor = ObjectActor(num_objects=6, workspace=3.0, stride=2.0, clearance=0.8, width=16)
     far = torch.randn(64, 24) * 10  # objects anywhere, even outside the workspace
     action = actor(far)
-    assert action[:, :2].abs().max() <= 3.0 and action[:, 2:].abs().max() <= 2.0
-    alone = ObjectActor(num_objects=1, workspace=3.0, stride=2.0, reach=1.5, width=16)
-    obs = torch.cat([torch.rand(64, 2) * 2 - 1, torch.zeros(64, 2)], -1)  # one object well inside
-    start = alone(obs)[:, :2]
-    assert ((start - obs[:, :2]).abs() <= 1.5).all()  # within reach of the object, per coordinate
-    # with several objects the push is one object's proposal, never a blend, and the scores still learn
-    obs = torch.rand(64, 24) * 4 - 2  # six objects inside the workspace
+    assert action[:, :2].abs().max() <= 3.0 and action[:, 2:].norm(dim=-1).max() <= 2.0
+    obs = torch.rand(64, 24) * 2 - 1  # six objects inside the workspace
     action = actor(obs)
-    out = actor.scene.output(actor.scene.hidden(obs)).unflatten(-1, (6, 5))
-    proposals = (obs.view(64, 6, 4)[..., :2] + 1.5 * torch.tanh(out[..., 1:3])).clamp(-3.0, 3.0)
+    out = actor.scene.output(actor.scene.hidden(obs)).unflatten(-1, (6, 4))
     best = out[..., 0].argmax(-1)
-    assert torch.allclose(action[:, :2], proposals[torch.arange(64), best])  # the top-scoring object's start
-    assert torch.allclose(action[:, 2:], 2.0 * torch.tanh(out[torch.arange(64), best, 3:5]))  # and push
+    centre = obs.view(64, 6, 4)[torch.arange(64), best, :2]
+    start, push = action[:, :2], action[:, 2:]
+    toward = push / push.norm(dim=-1, keepdim=True)
+    behind = ((centre - start) * toward).sum(-1)  # the top-scoring object's approach: clearance behind its centre
+    beside = (centre - start)[:, 0] * toward[:, 1] - (centre - start)[:, 1] * toward[:, 0]
+    torch.testing.assert_close(behind, torch.full((64,), 0.8))
+    assert (beside.abs() < 0.8).all() and ((start - centre).norm(dim=-1) >= 0.8 - 1e-6).all()  # never inside it
     action.sum().backward()
     assert actor.scene.head[-1].weight.grad[0].abs().sum() > 0  # (row 0 of the last layer: the scores)
+    with pytest.raises(ValueError, match="clearance"):
+        ObjectActor(num_objects=2, workspace=3.0, stride=2.0, clearance=[0.5, 0.0])
+
+
+def test_a_push_from_the_clearance_of_make_td3_never_starts_inside_its_object():
+    from rtg.algos.td3 import push_clearance
+    from rtg.sim.geometry import polygons_overlap
+
+    env = rtg.make_env("artmanip", num_envs=2, seed=0, action_mode="continuous")
+    state = env.task.sample_initial_states(256, torch.Generator().manual_seed(0))
+    clearance = push_clearance(env).double()
+    mask = env.sim.tensors.vertex_mask
+    for k in range(1, 7):  # the pusher placed clearance from object k in any direction, and a bit closer
+        for scale, expected in ((1.0, False), (0.5, True)):
+            angle = torch.rand(256, dtype=torch.float64) * 2 * math.pi
+            placed = state.clone()
+            placed[:, 0, :2] = state[:, k, :2] + scale * clearance[k - 1] * torch.stack([angle.cos(), angle.sin()], -1)
+            world = env.sim.world_vertices(placed)
+            hit = polygons_overlap(world[:, 0], mask[0], world[:, k], mask[k])
+            assert bool(hit.all()) if expected else not hit.any()
 
 
 def test_object_td3_updates_its_actor_and_critic_and_fits_a_batch():
