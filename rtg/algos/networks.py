@@ -114,10 +114,12 @@ class ObjectActor(nn.Module):
     Each object proposes, with weights shared by all objects (as :class:`ObjectQNetwork`), a push at
     itself and a score; the push is the proposal of the object that scores highest. A proposal is an
     approach: a direction (an angle), a lateral offset within ``±clearance`` of the line through the
-    object's centre, and a length up to ``stride``; it starts ``clearance`` behind the centre along
-    that line, so it never starts inside its own object (a push that starts overlapping a body is a
-    no-op, and a start at the centre — where an offset of 0 would put it — is one: measured, such an
-    actor moved an object on 3 % of its pushes from ArtManip states one push from the goal). The
+    object's centre, and a length within ``travel`` (fractions of ``stride``, as the continuous RTG
+    data's pushes, :func:`rtg.search.sample_pushes`); it starts ``clearance`` behind the centre along
+    that line, so it never starts inside its own object. Both rule out no-op pushes, which a TD3
+    actor otherwise learns near the goal, where a wrong push costs more than none (measured on
+    ArtManip: a start at the centre, where an offset of 0 puts it, is a no-op, and such an actor moved
+    an object on 3 % of its pushes one push from the goal; with lengths down to 0, 1 %). The
     choice is straight-through: its gradient reaches the scores as if the proposals were blended by a
     softmax over them, while the push itself is always one object's (a blend starts between objects,
     where a push touches nothing). A flat MLP must learn where the objects are before its pushes touch
@@ -129,6 +131,7 @@ class ObjectActor(nn.Module):
         workspace, stride: the action box: starts within ±workspace, displacements within ±stride.
         clearance: per object (or one for all), how far from its centre its pushes start: its
             circumradius plus the pusher's (:func:`rtg.algos.make_td3` takes it from the scene).
+        travel: ``(low, high)``, the push lengths as fractions of ``stride``, 0 < low <= high <= 1.
         width: hidden width.
         features: observation features per object (x, y first).
 
@@ -140,14 +143,16 @@ class ObjectActor(nn.Module):
         (torch.Size([5, 4]), True)
     """
 
-    def __init__(self, num_objects: int, workspace: float, stride: float, clearance=1.0, width: int = 256,
-                 features: int = 4):
+    def __init__(self, num_objects: int, workspace: float, stride: float, clearance=1.0,
+                 travel: tuple[float, float] = (0.5, 1.0), width: int = 256, features: int = 4):
         super().__init__()
         clearance = torch.as_tensor(clearance, dtype=torch.float32).expand(num_objects).clone()
         if not (workspace > 0 and stride > 0 and bool((clearance > 0).all())):
             raise ValueError(f"workspace, stride and clearance must be > 0, got {workspace}, {stride}, {clearance}")
+        if not 0 < travel[0] <= travel[1] <= 1:
+            raise ValueError(f"travel must be (low, high) with 0 < low <= high <= 1, got {travel!r}")
         self.scene = ObjectQNetwork(num_objects, width, features, outputs=4)  # score, angle, offset, length
-        self.workspace, self.stride = float(workspace), float(stride)
+        self.workspace, self.stride, self.travel = float(workspace), float(stride), (float(travel[0]), float(travel[1]))
         self.register_buffer("clearance", clearance)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
@@ -160,7 +165,8 @@ class ObjectActor(nn.Module):
         across = torch.stack([-toward[..., 1], toward[..., 0]], -1)
         offset = (self.clearance * torch.tanh(out[..., 2])).unsqueeze(-1)
         start = centre - self.clearance.unsqueeze(-1) * toward + offset * across
-        displacement = (self.stride * torch.sigmoid(out[..., 3])).unsqueeze(-1) * toward
+        low, high = self.travel
+        displacement = (self.stride * (low + (high - low) * torch.sigmoid(out[..., 3]))).unsqueeze(-1) * toward
         start, displacement = (weight * start).sum(-2), (weight * displacement).sum(-2)
         return torch.cat([start.clamp(-self.workspace, self.workspace), displacement], -1)
 

@@ -85,7 +85,8 @@ def test_object_actor_stays_in_the_action_box_and_pushes_one_object_from_outside
     actor = ObjectActor(num_objects=6, workspace=3.0, stride=2.0, clearance=0.8, width=16)
     far = torch.randn(64, 24) * 10  # objects anywhere, even outside the workspace
     action = actor(far)
-    assert action[:, :2].abs().max() <= 3.0 and action[:, 2:].norm(dim=-1).max() <= 2.0
+    length = action[:, 2:].norm(dim=-1)
+    assert action[:, :2].abs().max() <= 3.0 and length.max() <= 2.0 and length.min() >= 1.0  # travel (0.5, 1)
     obs = torch.rand(64, 24) * 2 - 1  # six objects inside the workspace
     action = actor(obs)
     out = actor.scene.output(actor.scene.hidden(obs)).unflatten(-1, (6, 4))
@@ -101,6 +102,8 @@ def test_object_actor_stays_in_the_action_box_and_pushes_one_object_from_outside
     assert actor.scene.head[-1].weight.grad[0].abs().sum() > 0  # (row 0 of the last layer: the scores)
     with pytest.raises(ValueError, match="clearance"):
         ObjectActor(num_objects=2, workspace=3.0, stride=2.0, clearance=[0.5, 0.0])
+    with pytest.raises(ValueError, match="travel"):
+        ObjectActor(num_objects=2, workspace=3.0, stride=2.0, travel=(0.0, 1.0))
 
 
 def test_a_push_from_the_clearance_of_make_td3_never_starts_inside_its_object():
