@@ -37,6 +37,7 @@ from tensordict import TensorDict
 import rtg
 from rtg.algos import TABLE2_GAMMA, LogValueDQNLoss, home_directions, make_dqn, make_td3
 from rtg.search import load_dataset, pushes_to_goal
+from rtg.sim.push import pusher_overlaps
 
 PUSH_COUNTS = (1, 2, 4, 8, 16)  # TD3: the RTG states probed, by pushes to the goal along their chain
 
@@ -106,13 +107,17 @@ def bellman_residual(agent, data: TensorDict, gamma: float) -> list[dict]:
 
 
 def actor_episodes(env, agent, states: torch.Tensor) -> dict:
-    """The TD3 actor's greedy episodes from ``states``: success, pushes taken, and the share of them that
-    moved an object (a push that touches nothing leaves the state as it was)."""
+    """The TD3 actor's greedy episodes from ``states``: success, pushes taken, the share of them that
+    moved an object (a push that touches nothing leaves the state as it was) and the share that started
+    overlapping a body (a no-op: ``rtg.sim.push.drive_pusher`` simulates nothing)."""
     td = env.reset(TensorDict({"state": states}, [env.num_envs]), set_state=True)
     alive, success = torch.ones(env.num_envs, dtype=torch.bool), torch.zeros(env.num_envs, dtype=torch.bool)
-    pushes = moved = 0
+    pushes = moved = overlapping = 0
     for _ in range(env.horizon):
         td = agent.greedy(td)
+        placed = td["state"].clone()
+        placed[:, 0, :2], placed[:, 0, 2:] = td["action"][:, :2].to(placed), 0.0
+        overlapping += int((pusher_overlaps(env.sim, placed) & alive).sum())
         nxt = env.step(td)["next"]
         change = (nxt["state"][:, 1:] - td["state"][:, 1:]).abs().flatten(1).amax(-1) > 1e-9
         pushes, moved = pushes + int(alive.sum()), moved + int((change & alive).sum())
@@ -122,7 +127,7 @@ def actor_episodes(env, agent, states: torch.Tensor) -> dict:
         if not alive.any():
             break
     return {"episodes": env.num_envs, "success_rate": float(success.double().mean()), "pushes": pushes,
-            "pushes_moving_an_object": moved / max(pushes, 1)}
+            "pushes_moving_an_object": moved / max(pushes, 1), "pushes_starting_in_a_body": overlapping / max(pushes, 1)}
 
 
 def critic_preference(agent, data: TensorDict) -> dict:
@@ -156,8 +161,8 @@ def diagnose_td3(args, ckpt: dict, gamma: float) -> dict:
     genuine = data["genuine"].nonzero().squeeze(-1)  # (a chain reaches the goal only through genuine links)
     sample = genuine[torch.randperm(len(genuine), generator=gen)[:20 * args.probe_states]]
     pushes = pushes_to_goal(env, data, rows=sample)
-    print(f"{'start states':>24} {'n':>5} {'success':>8} {'pushes moving':>14} {'Q data':>8} {'Q actor':>8} "
-          f"{'actor rated higher':>19}")
+    print(f"{'start states':>24} {'n':>5} {'success':>8} {'pushes moving':>14} {'starting in':>12} {'Q data':>8} "
+          f"{'Q actor':>8} {'actor rated higher':>19}")
     rows = [("p(s0)", report["p(s0)"], {})]
     for k in PUSH_COUNTS:
         picked = sample[pushes == k][:args.probe_states]
@@ -169,6 +174,7 @@ def diagnose_td3(args, ckpt: dict, gamma: float) -> dict:
         rows.append((f"RTG, {k} pushes from goal", episodes, critic))
     for name, ep, critic in rows:
         print(f"{name:>24} {ep['episodes']:>5} {ep['success_rate']:>8.1%} {ep['pushes_moving_an_object']:>14.1%} "
+              f"{ep['pushes_starting_in_a_body']:>12.1%} "
               + (f"{critic['q_data']:>8.4f} {critic['q_actor']:>8.4f} {critic['actor_rated_higher']:>19.1%}"
                  if critic else ""))
     return report
