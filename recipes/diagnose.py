@@ -147,7 +147,8 @@ def critic_preference(agent, data: TensorDict) -> dict:
 
 def diagnose_td3(args, ckpt: dict, gamma: float) -> dict:
     cfg, task = ckpt["config"], ckpt["config"]["task"]
-    make = lambda n: rtg.make_env(task, num_envs=n, seed=cfg["eval_seed"], action_mode="continuous")  # noqa: E731
+    make = lambda n: rtg.make_env(task, num_envs=n, seed=cfg["eval_seed"], action_mode="continuous",  # noqa: E731
+                                  terminate_outside=cfg.get("terminate_outside", False))
     env = make(cfg["eval_episodes"])
     agent = make_td3(env, gamma, cfg["lr"], num_cells=[int(h) for h in cfg["hidden"].split(",")],
                      bc_weight=cfg.get("bc_weight", 0.0), architecture=cfg.get("network", "mlp"),

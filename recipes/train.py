@@ -59,8 +59,9 @@ from tqdm import tqdm
 
 import rtg
 from rtg.algos import (ARCHITECTURES, CHAIN_ACTION_KEY, LOSS_FUNCTIONS, METHODS, RETURN_BOUND_KEY, TABLE2_GAMMA,
-                       VALUE_TRANSFORMS, StartCurriculum, chain_actions, backplay_stages, demonstrations, evaluate, iher_rewards, make_bc, make_cql,
-                       make_dqn, make_td3, random_transitions, rcg_stages, scripted_transitions)
+                       VALUE_TRANSFORMS, StartCurriculum, backplay_stages, chain_actions, demonstrations, evaluate,
+                       iher_rewards, make_bc, make_cql, make_dqn, make_td3, random_transitions, rcg_stages,
+                       scripted_transitions)
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.envs import PushEnv
 from rtg.envs.dynamics import DYNAMICS_BACKENDS

@@ -116,10 +116,9 @@ class ObjectActor(nn.Module):
     approach: a direction (an angle), a lateral offset within ``±clearance`` of the line through the
     object's centre, and a length within ``travel`` (fractions of ``stride``, as the continuous RTG
     data's pushes, :func:`rtg.search.sample_pushes`); it starts ``clearance`` behind the centre along
-    that line, so it never starts inside its own object. Both rule out no-op pushes, which a TD3
-    actor otherwise learns near the goal, where a wrong push costs more than none (measured on
-    ArtManip: a start at the centre, where an offset of 0 puts it, is a no-op, and such an actor moved
-    an object on 3 % of its pushes one push from the goal; with lengths down to 0, 1 %). The
+    that line, so it never starts inside its own object. Both rule out no-op pushes (a start that
+    overlaps a body simulates nothing, nor does a push of no length), which a TD3 actor otherwise
+    learns near the goal, where a wrong push costs more than none (``results/README.md``). The
     choice is straight-through: its gradient reaches the scores as if the proposals were blended by a
     softmax over them, while the push itself is always one object's (a blend starts between objects,
     where a push touches nothing). A flat MLP must learn where the objects are before its pushes touch

@@ -79,7 +79,7 @@ class LogValueTD0(TD0Estimator):
         if not 0.0 < gamma < 1.0 or not log_floor < log_ceiling:
             raise ValueError(f"gamma must be in (0, 1) and log_floor < log_ceiling, got {gamma}, {log_floor}, "
                              f"{log_ceiling}")
-        self.log_gamma, self.log_floor, self.log_ceiling = float(gamma), float(log_floor), float(log_ceiling)
+        self.log_floor, self.log_ceiling = float(log_floor), float(log_ceiling)
 
     def value_estimate(self, tensordict, target_params=None, next_value=None, **kwargs) -> torch.Tensor:
         if next_value is None:
@@ -89,7 +89,7 @@ class LogValueTD0(TD0Estimator):
             next_value = torch.maximum(next_value, chain.reshape(next_value.shape))
         reward = tensordict.get(("next", self.tensor_keys.reward))
         alive = ~tensordict.get(("next", self.tensor_keys.terminated))
-        return log_value_target(reward, alive, next_value, self.log_gamma, self.log_floor, self.log_ceiling)
+        return log_value_target(reward, alive, next_value, float(self.gamma), self.log_floor, self.log_ceiling)
 
 
 def push_clearance(env: PushEnv, margin: float = 0.02) -> torch.Tensor:
