@@ -14,6 +14,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from rtg.envs.dynamics import DIRECTIONS
+from rtg.sim import Simulator, pusher_start
 
 __all__ = ["BFloat16Hidden", "ObjectActor", "ObjectCritic", "ObjectQNetwork"]
 
@@ -111,63 +112,79 @@ class ObjectActor(nn.Module):
     """A TD3 actor for the continuous push that aims at objects: ``(..., 4 N)`` observations to
     ``(..., 4)`` actions ``(x, y, Δx, Δy)`` in the action box.
 
-    Each object proposes, with weights shared by all objects (as :class:`ObjectQNetwork`), a push at
-    itself and a score; the push is the proposal of the object that scores highest. A proposal is an
-    approach: a direction (an angle), a lateral offset within ``±clearance`` of the line through the
-    object's centre, and a length within ``travel`` (fractions of ``stride``, as the continuous RTG
-    data's pushes, :func:`rtg.search.sample_pushes`); it starts ``clearance`` behind the centre along
-    that line, so it never starts inside its own object. Both rule out no-op pushes (a start that
-    overlaps a body simulates nothing, nor does a push of no length), which a TD3 actor otherwise
-    learns near the goal, where a wrong push costs more than none (``results/README.md``). The
-    choice is straight-through: its gradient reaches the scores as if the proposals were blended by a
-    softmax over them, while the push itself is always one object's (a blend starts between objects,
-    where a push touches nothing). A flat MLP must learn where the objects are before its pushes touch
-    anything (a uniform continuous push moves an object on 11 % of Gathering's steps); this one aims
-    at one from the first update.
+    Each object proposes, with weights shared by all objects (as :class:`ObjectQNetwork`), a push of
+    itself and a score; the push is the proposal of the object that scores highest. A proposal is a
+    direction (an angle) and a length within ``travel`` (fractions of ``stride``); the push starts where
+    the discrete pushes and the continuous RTG data's start (:func:`rtg.sim.pusher_start`, the α rule):
+    behind the object's centre along that direction, moved back until the pusher is clear of every
+    body. So no push is a no-op (a start that overlaps a body simulates nothing, nor does a push of no
+    length), which a TD3 actor otherwise learns near the goal, where a wrong push costs more than none.
+    The start's derivative turns it about the centre with the direction (its distance held). The choice
+    is straight-through: the push is always one object's (a blend starts between objects, touching
+    nothing), while the scores' gradient is the softmax blend's, each object's start taken as its
+    circumradius plus the pusher's behind its centre (the α rule for the chosen object only: it costs a
+    separating-axis test against every body).
 
     Args:
         num_objects: N.
+        sim: the scene's simulator (its polygons place the starts).
         workspace, stride: the action box: starts within ±workspace, displacements within ±stride.
-        clearance: per object (or one for all), how far from its centre its pushes start: its
-            circumradius plus the pusher's (:func:`rtg.algos.make_td3` takes it from the scene).
         travel: ``(low, high)``, the push lengths as fractions of ``stride``, 0 < low <= high <= 1.
         width: hidden width.
-        features: observation features per object (x, y first).
+        features: observation features per object (x, y, cos θ, sin θ first).
 
     Example:
-        >>> import torch
-        >>> actor = ObjectActor(num_objects=6, workspace=3.0, stride=2.0, clearance=0.8, width=32)
-        >>> action = actor(torch.randn(5, 24))
-        >>> action.shape, bool(action[:, 2:].norm(dim=-1).max() <= 2.0)
-        (torch.Size([5, 4]), True)
+        >>> import torch, rtg
+        >>> env = rtg.make_env("gathering", seed=0, action_mode="continuous")
+        >>> actor = ObjectActor(6, env.sim, env.workspace, env.push_stride, width=32)
+        >>> action = actor(env.reset()["observation"][None])
+        >>> action.shape, bool(action[:, 2:].norm(dim=-1).max() <= env.push_stride)
+        (torch.Size([1, 4]), True)
     """
 
-    def __init__(self, num_objects: int, workspace: float, stride: float, clearance=1.0,
+    def __init__(self, num_objects: int, sim: Simulator, workspace: float, stride: float,
                  travel: tuple[float, float] = (0.5, 1.0), width: int = 256, features: int = 4):
         super().__init__()
-        clearance = torch.as_tensor(clearance, dtype=torch.float32).expand(num_objects).clone()
-        if not (workspace > 0 and stride > 0 and bool((clearance > 0).all())):
-            raise ValueError(f"workspace, stride and clearance must be > 0, got {workspace}, {stride}, {clearance}")
+        if sim.num_bodies != num_objects + 1:
+            raise ValueError(f"sim must hold the pusher and num_objects={num_objects} bodies, got {sim.num_bodies}")
+        if not (workspace > 0 and stride > 0):
+            raise ValueError(f"workspace and stride must be > 0, got {workspace}, {stride}")
         if not 0 < travel[0] <= travel[1] <= 1:
             raise ValueError(f"travel must be (low, high) with 0 < low <= high <= 1, got {travel!r}")
-        self.scene = ObjectQNetwork(num_objects, width, features, outputs=4)  # score, angle, offset, length
+        self.scene = ObjectQNetwork(num_objects, width, features, outputs=3)  # score, angle, length
+        self.sim = sim
         self.workspace, self.stride, self.travel = float(workspace), float(stride), (float(travel[0]), float(travel[1]))
-        self.register_buffer("clearance", clearance)
+        radius = (sim.tensors.vertices.norm(dim=-1) * sim.tensors.vertex_mask).amax(-1).float()
+        self.register_buffer("reach", radius[1:] + radius[0])  # (N,) the scores' gradient's start distances
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        out = self.scene.output(self.scene.hidden(observation)).unflatten(-1, (self.scene.num_objects, 4))
+        n = self.scene.num_objects
+        out = self.scene.output(self.scene.hidden(observation)).unflatten(-1, (n, 3))
         soft = torch.softmax(out[..., 0], -1)
-        hard = F.one_hot(soft.argmax(-1), soft.shape[-1]).to(soft.dtype)
-        weight = (hard + soft - soft.detach()).unsqueeze(-1)  # one-hot forward, the softmax's gradient backward
-        centre = observation.unflatten(-1, (self.scene.num_objects, self.scene.features))[..., :2]
-        toward = torch.stack([out[..., 1].cos(), out[..., 1].sin()], -1)  # the push direction
-        across = torch.stack([-toward[..., 1], toward[..., 0]], -1)
-        offset = (self.clearance * torch.tanh(out[..., 2])).unsqueeze(-1)
-        start = centre - self.clearance.unsqueeze(-1) * toward + offset * across
+        choice = soft.argmax(-1, keepdim=True)
+        blend = (soft - soft.detach()).unsqueeze(-1)  # zero forward, the softmax's gradient backward
+        toward = torch.stack([out[..., 1].cos(), out[..., 1].sin()], -1)  # (..., N, 2) push directions
         low, high = self.travel
-        displacement = (self.stride * (low + (high - low) * torch.sigmoid(out[..., 3]))).unsqueeze(-1) * toward
-        start, displacement = (weight * start).sum(-2), (weight * displacement).sum(-2)
+        displacement = (self.stride * (low + (high - low) * torch.sigmoid(out[..., 2]))).unsqueeze(-1) * toward
+        centre = observation.unflatten(-1, (n, self.scene.features))[..., :2]
+        pick = lambda x: x.gather(-2, choice.unsqueeze(-1).expand(*choice.shape, 2)).squeeze(-2)  # noqa: E731
+        start = self.start(observation, choice.squeeze(-1), pick(toward))
+        start = start + (blend * (centre - self.reach.unsqueeze(-1) * toward)).sum(-2)
+        displacement = pick(displacement) + (blend * displacement).sum(-2)
         return torch.cat([start.clamp(-self.workspace, self.workspace), displacement], -1)
+
+    def start(self, observation: torch.Tensor, choice: torch.Tensor, toward: torch.Tensor) -> torch.Tensor:
+        """``(..., 2)``: where a push of object ``choice`` (0-based) along ``toward`` starts by the α rule,
+        differentiable in ``toward`` with its distance from the centre held."""
+        n = self.scene.num_objects
+        objects = observation.unflatten(-1, (n, self.scene.features)).detach()
+        pose = torch.cat([objects[..., :2], torch.atan2(objects[..., 3], objects[..., 2]).unsqueeze(-1)], -1)
+        state = F.pad(pose, (0, 3, 1, 0))  # (..., N + 1, 6): the pusher's row first, zero velocities
+        with torch.no_grad():
+            placed = pusher_start(self.sim, state, choice + 1, toward).to(observation.dtype)
+        centre = objects[..., :2].gather(-2, choice[..., None, None].expand(*choice.shape, 1, 2)).squeeze(-2)
+        behind = ((placed - centre) * toward.detach()).sum(-1, keepdim=True)  # α: negative
+        return centre + behind * toward
 
 
 class ObjectCritic(nn.Module):

@@ -92,14 +92,6 @@ class LogValueTD0(TD0Estimator):
         return log_value_target(reward, alive, next_value, float(self.gamma), self.log_floor, self.log_ceiling)
 
 
-def push_clearance(env: PushEnv, margin: float = 0.02) -> torch.Tensor:
-    """``(N,)``: per object, the circumradius of its polygon plus the pusher's and ``margin``: a push that
-    starts that far from the object's centre does not overlap it."""
-    tensors = env.sim.tensors
-    radius = (tensors.vertices.norm(dim=-1) * tensors.vertex_mask).amax(-1).float()
-    return radius[1:] + radius[0] + margin
-
-
 @dataclass
 class TD3Agent:
     """Actor, twin critics, their targets and optimisers; the actor is updated every ``actor_delay`` steps.
@@ -200,7 +192,7 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     0 is plain TD3, the paper's. ``architecture``: ``"mlp"`` (the paper's: MLPs of ``num_cells`` over the
     flat observation and action) or ``"objects"`` (:class:`~rtg.algos.networks.ObjectActor` and
     :class:`~rtg.algos.networks.ObjectCritic` of width ``num_cells[0]``: pushes proposed by, and valued
-    from, each object). ``value_transform``: ``"none"`` (the paper's TD3) or ``"log"`` (the critics learn
+    from, each object; its exploration and target-smoothing noise perturb the displacement only). ``value_transform``: ``"none"`` (the paper's TD3) or ``"log"`` (the critics learn
     log Q, :class:`LogValueTD0`, starting at the floor ``floor_pushes · log γ``; 0: the env's horizon).
     ``chain_targets`` (log critics only): rows with an RTG chain's next push (``("next", "chain_action")``,
     :func:`chain_actions`) back up from the better of it and the target actor's push (not in the paper).
@@ -229,7 +221,7 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     if architecture == "objects":
         n, width = env.task.num_objects, int(num_cells[0])
         actor = TensorDictSequential(TensorDictModule(
-            ObjectActor(n, env.workspace, env.push_stride, clearance=push_clearance(env), width=width),
+            ObjectActor(n, env.sim, env.workspace, env.push_stride, width=width),
             ["observation"], ["action"]))
         qvalue = ValueOperator(ObjectCritic(n, width), in_keys=["observation", "action"])
     else:
@@ -255,6 +247,10 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     scale = float((spec.space.high - spec.space.low).mean() / 2)
     exploration = AdditiveGaussianModule(spec=spec, sigma_init=exploration_sigma * scale,
                                          sigma_end=exploration_sigma * scale)
+    if architecture == "objects":  # noise on the push, not on where it starts: a start nudged toward its object
+        moves = torch.tensor([0.0, 0.0, 1.0, 1.0])  # overlaps it (a no-op), and ObjectActor's starts are clear
+        loss.policy_noise = policy_noise * moves
+        exploration.std = moves
     actor_opt = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=lr)
     critic_opt = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=lr)
     return TD3Agent(actor, TensorDictSequential(actor, exploration), exploration, loss, SoftUpdate(loss, tau=tau),

@@ -78,50 +78,44 @@ def test_bfloat16_hidden_layers_track_float32_and_keep_float32_values(architectu
         make_dqn(env, 0.8, precision="float16")
 
 
-def test_object_actor_stays_in_the_action_box_and_pushes_one_object_from_outside_it():
+def test_object_actor_starts_its_push_behind_one_object_where_the_alpha_rule_does_clear_of_every_body():
     from rtg.algos.networks import ObjectActor
+    from rtg.sim import pusher_start
+    from rtg.sim.push import pusher_overlaps
 
     torch.manual_seed(0)
-    actor = ObjectActor(num_objects=6, workspace=3.0, stride=2.0, clearance=0.8, width=16)
-    far = torch.randn(64, 24) * 10  # objects anywhere, even outside the workspace
-    action = actor(far)
-    length = action[:, 2:].norm(dim=-1)
-    assert action[:, :2].abs().max() <= 3.0 and length.max() <= 2.0 and length.min() >= 1.0  # travel (0.5, 1)
-    obs = torch.rand(64, 24) * 2 - 1  # six objects inside the workspace
+    env = rtg.make_env("artmanip", seed=0, action_mode="continuous")
+    actor = ObjectActor(6, env.sim, env.workspace, env.push_stride, width=16)
+    state = env.task.sample_initial_states(128, torch.Generator().manual_seed(0))  # links side by side
+    obs = env.task.observation(state)
     action = actor(obs)
-    out = actor.scene.output(actor.scene.hidden(obs)).unflatten(-1, (6, 4))
-    best = out[..., 0].argmax(-1)
-    centre = obs.view(64, 6, 4)[torch.arange(64), best, :2]
-    start, push = action[:, :2], action[:, 2:]
-    toward = push / push.norm(dim=-1, keepdim=True)
-    behind = ((centre - start) * toward).sum(-1)  # the top-scoring object's approach: clearance behind its centre
-    beside = (centre - start)[:, 0] * toward[:, 1] - (centre - start)[:, 1] * toward[:, 0]
-    torch.testing.assert_close(behind, torch.full((64,), 0.8))
-    assert (beside.abs() < 0.8).all() and ((start - centre).norm(dim=-1) >= 0.8 - 1e-6).all()  # never inside it
+    start, push = action[:, :2].detach().double(), action[:, 2:].detach().double()
+    length = push.norm(dim=-1)
+    assert length.max() <= env.push_stride + 1e-6 and length.min() >= 0.5 * env.push_stride - 1e-6  # travel (0.5, 1)
+    best = actor.scene.output(actor.scene.hidden(obs)).unflatten(-1, (6, 3))[..., 0].argmax(-1)
+    centre = state[torch.arange(128), best + 1, :2]
+    toward = push / length[:, None]
+    offset = start - centre
+    assert (offset * toward).sum(-1).max() < 0  # behind the chosen object's centre ...
+    torch.testing.assert_close(offset[:, 0] * toward[:, 1] - offset[:, 1] * toward[:, 0],
+                               torch.zeros(128, dtype=torch.float64), atol=1e-5, rtol=0)  # ... on its line
+
+    def overlaps(at: torch.Tensor) -> torch.Tensor:  # the exact polygon test, the pusher placed at ``at``
+        placed = state.clone()
+        placed[:, 0, :2], placed[:, 0, 2:] = at, 0.0
+        return pusher_overlaps(env.sim, placed)
+
+    inside = (start.abs() < env.workspace).all(-1)  # (a start clamped into the box is not the α rule's)
+    assert inside.float().mean() > 0.9 and not overlaps(start)[inside].any()
+    rule = pusher_start(env.sim, state, best + 1, toward)  # (tested against the exact geometry in tests/sim)
+    torch.testing.assert_close(start[inside], rule[inside], atol=1e-5, rtol=0)
     action.sum().backward()
-    assert actor.scene.head[-1].weight.grad[0].abs().sum() > 0  # (row 0 of the last layer: the scores)
-    with pytest.raises(ValueError, match="clearance"):
-        ObjectActor(num_objects=2, workspace=3.0, stride=2.0, clearance=[0.5, 0.0])
+    head = actor.scene.head[-1].weight.grad  # rows 0, 1, 2 of the last layer: the scores, angles, lengths
+    assert all(head[row].abs().sum() > 0 for row in range(3))
+    with pytest.raises(ValueError, match="num_objects"):
+        ObjectActor(5, env.sim, env.workspace, env.push_stride)
     with pytest.raises(ValueError, match="travel"):
-        ObjectActor(num_objects=2, workspace=3.0, stride=2.0, travel=(0.0, 1.0))
-
-
-def test_a_push_from_the_clearance_of_make_td3_never_starts_inside_its_object():
-    from rtg.algos.td3 import push_clearance
-    from rtg.sim.geometry import polygons_overlap
-
-    env = rtg.make_env("artmanip", num_envs=2, seed=0, action_mode="continuous")
-    state = env.task.sample_initial_states(256, torch.Generator().manual_seed(0))
-    clearance = push_clearance(env).double()
-    mask = env.sim.tensors.vertex_mask
-    for k in range(1, 7):  # the pusher placed clearance from object k in any direction, and a bit closer
-        for scale, expected in ((1.0, False), (0.5, True)):
-            angle = torch.rand(256, dtype=torch.float64) * 2 * math.pi
-            placed = state.clone()
-            placed[:, 0, :2] = state[:, k, :2] + scale * clearance[k - 1] * torch.stack([angle.cos(), angle.sin()], -1)
-            world = env.sim.world_vertices(placed)
-            hit = polygons_overlap(world[:, 0], mask[0], world[:, k], mask[k])
-            assert bool(hit.all()) if expected else not hit.any()
+        ObjectActor(6, env.sim, env.workspace, env.push_stride, travel=(0.0, 1.0))
 
 
 def test_object_td3_updates_its_actor_and_critic_and_fits_a_batch():

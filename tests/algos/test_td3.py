@@ -118,3 +118,18 @@ def test_chain_actions_are_each_rows_parent_push():
     data = TensorDict({"action": torch.arange(12.0).view(3, 4), "parent": torch.tensor([-1, 0, 1])}, [3])
     out = chain_actions(data)
     assert out[0].isnan().all() and torch.equal(out[1:], data["action"][:2])
+
+
+def test_the_object_actors_exploration_and_target_smoothing_perturb_the_push_not_its_start():
+    env = rtg.make_env("artmanip", num_envs=64, seed=0, action_mode="continuous")
+    agent = make_td3(env, gamma=0.95, num_cells=(16,), architecture="objects", value_transform="log")
+    td = env.reset()
+    with torch.no_grad():
+        greedy, noisy = agent.actor(td.clone())["action"], agent.policy(td.clone())["action"]
+    assert torch.equal(noisy[:, :2], greedy[:, :2])  # the α rule's starts, clear of every body
+    assert (noisy[:, 2:] - greedy[:, 2:]).abs().min() > 0
+    torch.testing.assert_close(agent.loss.policy_noise, torch.tensor([0.0, 0.0, 0.2, 0.2]))
+    plain = make_td3(env, gamma=0.95, num_cells=(16,))  # the paper's MLP TD3: noise on every coordinate
+    with torch.no_grad():
+        moved = plain.policy(td.clone())["action"] - plain.actor(td.clone())["action"]
+    assert moved[:, :2].abs().min() > 0 and plain.loss.policy_noise == 0.2
