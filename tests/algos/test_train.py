@@ -231,6 +231,13 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     assert sum(report["greedy"]["objects_inside_at_failure"]) == report["greedy"]["failures"]
     assert all(0.0 <= v <= 1.0 for v in report["direction_probe"].values())
     assert [r["depth"] for r in report["bellman"]] == [1]  # the tiny dataset is one reverse step deep
+    # and a TD3 run's: the object actor's greedy episodes, none of whose pushes starts in a body (the α rule)
+    _recipe("diagnose").main([str(chained / "checkpoint.pt"), "--probe-states", "8"])
+    report = json.loads((chained / "diagnosis.json").read_text())
+    episodes = report["p(s0)"]
+    assert episodes["pushes"] > 0 and 0.0 <= episodes["success_rate"] <= 1.0
+    assert episodes["pushes_starting_in_a_body"] == 0.0 and episodes["pushes_moving_an_object"] > 0
+    assert all(0.0 <= row["q_data"] for key, row in report.items() if key.endswith("from the goal"))
 
 
 def test_td3_bc_pulls_the_actor_to_the_offline_actions_only():
