@@ -37,6 +37,7 @@ from tensordict import TensorDict
 import rtg
 from rtg.algos import TABLE2_GAMMA, LogValueDQNLoss, home_directions, make_dqn, make_td3
 from rtg.search import load_dataset, pushes_to_goal
+from rtg.sim import pusher_start
 from rtg.sim.push import pusher_overlaps
 
 PUSH_COUNTS = (1, 2, 4, 8, 16)  # TD3: the RTG states probed, by pushes to the goal along their chain
@@ -130,7 +131,7 @@ def actor_episodes(env, agent, states: torch.Tensor) -> dict:
             "pushes_moving_an_object": moved / max(pushes, 1), "pushes_starting_in_a_body": overlapping / max(pushes, 1)}
 
 
-def critic_preference(agent, data: TensorDict) -> dict:
+def critic_preference(agent, sim, data: TensorDict) -> dict:
     """The first critic on ``data``'s rows: mean Q of the data's push and of the actor's, and how often
     it rates the actor's higher (Q is exp of the output for log-value critics)."""
     loss = agent.loss
@@ -141,8 +142,21 @@ def critic_preference(agent, data: TensorDict) -> dict:
                  for name, a in (("data", data["action"]), ("actor", actor_action))}
     if agent.log_values:
         value = {k: v.exp() for k, v in value.items()}
+    same = pushed_object(sim, data["state"], actor_action) == pushed_object(sim, data["state"], data["action"])
     return {"q_data": float(value["data"].mean()), "q_actor": float(value["actor"].mean()),
-            "actor_rated_higher": float((value["actor"] > value["data"]).double().mean())}
+            "actor_rated_higher": float((value["actor"] > value["data"]).double().mean()),
+            "actor_pushes_the_datas_object": float(same.double().mean())}
+
+
+def pushed_object(sim, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """``(B,)``: the object (0-based) whose α-rule start (``rtg.sim.pusher_start``) along each continuous
+    push's direction is nearest its start: the object an object-relative push (the data's, the object
+    actor's) was aimed at."""
+    n = sim.num_bodies - 1
+    direction = action[:, 2:].to(state) / action[:, 2:].to(state).norm(dim=-1, keepdim=True)
+    starts = pusher_start(sim, state[:, None].expand(-1, n, -1, -1), torch.arange(1, n + 1).expand(len(state), n),
+                          direction[:, None].expand(-1, n, -1))
+    return (starts - action[:, None, :2].to(state)).norm(dim=-1).argmin(-1)
 
 
 def diagnose_td3(args, ckpt: dict, gamma: float) -> dict:
@@ -163,20 +177,21 @@ def diagnose_td3(args, ckpt: dict, gamma: float) -> dict:
     sample = genuine[torch.randperm(len(genuine), generator=gen)[:20 * args.probe_states]]
     pushes = pushes_to_goal(env, data, rows=sample)
     print(f"{'start states':>24} {'n':>5} {'success':>8} {'pushes moving':>14} {'starting in':>12} {'Q data':>8} "
-          f"{'Q actor':>8} {'actor rated higher':>19}")
+          f"{'Q actor':>8} {'actor rated higher':>19} {'same object':>12}")
     rows = [("p(s0)", report["p(s0)"], {})]
     for k in PUSH_COUNTS:
         picked = sample[pushes == k][:args.probe_states]
         if not len(picked):
             continue
         episodes = actor_episodes(make(len(picked)), agent, data["state"][picked])
-        critic = critic_preference(agent, data[picked])
+        critic = critic_preference(agent, env.sim, data[picked])
         report[f"{k} pushes from the goal"] = episodes | critic
         rows.append((f"RTG, {k} pushes from goal", episodes, critic))
     for name, ep, critic in rows:
         print(f"{name:>24} {ep['episodes']:>5} {ep['success_rate']:>8.1%} {ep['pushes_moving_an_object']:>14.1%} "
               f"{ep['pushes_starting_in_a_body']:>12.1%} "
-              + (f"{critic['q_data']:>8.4f} {critic['q_actor']:>8.4f} {critic['actor_rated_higher']:>19.1%}"
+              + (f"{critic['q_data']:>8.4f} {critic['q_actor']:>8.4f} {critic['actor_rated_higher']:>19.1%} "
+                 f"{critic['actor_pushes_the_datas_object']:>12.1%}"
                  if critic else ""))
     return report
 

@@ -14,7 +14,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from rtg.envs.dynamics import DIRECTIONS
-from rtg.sim import Simulator, pusher_start
+from rtg.sim import Simulator
+from rtg.sim.push import pusher_start_compiled
 
 __all__ = ["BFloat16Hidden", "ObjectActor", "ObjectCritic", "ObjectQNetwork"]
 
@@ -113,17 +114,18 @@ class ObjectActor(nn.Module):
     ``(..., 4)`` actions ``(x, y, Δx, Δy)`` in the action box.
 
     Each object proposes, with weights shared by all objects (as :class:`ObjectQNetwork`), a push of
-    itself and a score; the push is the proposal of the object that scores highest. A proposal is a
-    direction (an angle) and a length within ``travel`` (fractions of ``stride``); the push starts where
-    the discrete pushes and the continuous RTG data's start (:func:`rtg.sim.pusher_start`, the α rule):
-    behind the object's centre along that direction, moved back until the pusher is clear of every
-    body. So no push is a no-op (a start that overlaps a body simulates nothing, nor does a push of no
-    length), which a TD3 actor otherwise learns near the goal, where a wrong push costs more than none.
-    The start's derivative turns it about the centre with the direction (its distance held). The choice
-    is straight-through: the push is always one object's (a blend starts between objects, touching
-    nothing), while the scores' gradient is the softmax blend's, each object's start taken as its
-    circumradius plus the pusher's behind its centre (the α rule for the chosen object only: it costs a
-    separating-axis test against every body).
+    itself: a direction (an angle) and a length within ``travel`` (fractions of ``stride``), starting
+    where the discrete pushes and the continuous RTG data's start (the α rule of
+    :func:`rtg.sim.pusher_start`: behind the object's centre, moved back until the pusher is clear of
+    every body), so no proposal is a no-op (a start that overlaps a body simulates nothing, nor does a
+    push of no length). The action is the proposal of the object that scores highest, and the actor
+    step (:class:`rtg.algos.TD3Agent`) trains every proposal to raise the critic's value of it and
+    every score to predict that value, so the choice is the critic's, amortised: P-DQN's maximum over
+    a discrete choice with continuous parameters (Xiong et al., 2018) without evaluating the critic
+    N times per action. Which object to push is a discrete choice, which the deterministic policy
+    gradient does not learn (a straight-through softmax over the scores picked the data's object at
+    one push from the goal less often than chance). The start's derivative turns it about the
+    centre with the direction (its distance held).
 
     Args:
         num_objects: N.
@@ -137,9 +139,10 @@ class ObjectActor(nn.Module):
         >>> import torch, rtg
         >>> env = rtg.make_env("gathering", seed=0, action_mode="continuous")
         >>> actor = ObjectActor(6, env.sim, env.workspace, env.push_stride, width=32)
-        >>> action = actor(env.reset()["observation"][None])
-        >>> action.shape, bool(action[:, 2:].norm(dim=-1).max() <= env.push_stride)
-        (torch.Size([1, 4]), True)
+        >>> obs = env.reset()["observation"]  # (1, 24)
+        >>> proposals, scores = actor.propose(obs)
+        >>> proposals.shape, bool((actor(obs) == proposals[0, scores.argmax()]).all())
+        (torch.Size([1, 6, 4]), True)
     """
 
     def __init__(self, num_objects: int, sim: Simulator, workspace: float, stride: float,
@@ -151,40 +154,50 @@ class ObjectActor(nn.Module):
             raise ValueError(f"workspace and stride must be > 0, got {workspace}, {stride}")
         if not 0 < travel[0] <= travel[1] <= 1:
             raise ValueError(f"travel must be (low, high) with 0 < low <= high <= 1, got {travel!r}")
-        self.scene = ObjectQNetwork(num_objects, width, features, outputs=3)  # score, angle, length
+        self.scene = ObjectQNetwork(num_objects, width, features, outputs=3)  # angle, length, score
         self.sim = sim
         self.workspace, self.stride, self.travel = float(workspace), float(stride), (float(travel[0]), float(travel[1]))
-        radius = (sim.tensors.vertices.norm(dim=-1) * sim.tensors.vertex_mask).amax(-1).float()
-        self.register_buffer("reach", radius[1:] + radius[0])  # (N,) the scores' gradient's start distances
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        proposals, scores = self.propose(observation)
+        choice = scores.argmax(-1)
+        return proposals.gather(-2, choice[..., None, None].expand(*choice.shape, 1, 4)).squeeze(-2)
+
+    def propose(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(..., N, 4)`` pushes ``(x, y, Δx, Δy)``, one per object, differentiable in their directions and
+        lengths, and ``(..., N)`` their scores."""
         n = self.scene.num_objects
         out = self.scene.output(self.scene.hidden(observation)).unflatten(-1, (n, 3))
-        soft = torch.softmax(out[..., 0], -1)
-        choice = soft.argmax(-1, keepdim=True)
-        blend = (soft - soft.detach()).unsqueeze(-1)  # zero forward, the softmax's gradient backward
-        toward = torch.stack([out[..., 1].cos(), out[..., 1].sin()], -1)  # (..., N, 2) push directions
+        toward = torch.stack([out[..., 0].cos(), out[..., 0].sin()], -1)
         low, high = self.travel
-        displacement = (self.stride * (low + (high - low) * torch.sigmoid(out[..., 2]))).unsqueeze(-1) * toward
-        centre = observation.unflatten(-1, (n, self.scene.features))[..., :2]
-        pick = lambda x: x.gather(-2, choice.unsqueeze(-1).expand(*choice.shape, 2)).squeeze(-2)  # noqa: E731
-        start = self.start(observation, choice.squeeze(-1), pick(toward))
-        start = start + (blend * (centre - self.reach.unsqueeze(-1) * toward)).sum(-2)
-        displacement = pick(displacement) + (blend * displacement).sum(-2)
-        return torch.cat([start.clamp(-self.workspace, self.workspace), displacement], -1)
+        displacement = (self.stride * (low + (high - low) * torch.sigmoid(out[..., 1]))).unsqueeze(-1) * toward
+        state = self._state(observation)
+        centre = state[..., 1:, :2].to(observation.dtype)
+        placed = pusher_start_compiled(self.sim, state.unsqueeze(-3).expand(*state.shape[:-2], n, n + 1, 6),
+                                       self._bodies(observation), toward).to(observation.dtype)
+        behind = ((placed - centre) * toward.detach()).sum(-1, keepdim=True)  # α (negative), held
+        start = (centre + behind * toward).clamp(-self.workspace, self.workspace)
+        return torch.cat([start, displacement], -1), out[..., 2]
 
-    def start(self, observation: torch.Tensor, choice: torch.Tensor, toward: torch.Tensor) -> torch.Tensor:
-        """``(..., 2)``: where a push of object ``choice`` (0-based) along ``toward`` starts by the α rule,
-        differentiable in ``toward`` with its distance from the centre held."""
+    def aimed_object(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``(...)``: the object (0-based) whose α-rule start along each push's direction is nearest its
+        start: the object that an object-relative push (the RTG data's, this actor's) was aimed at."""
         n = self.scene.num_objects
-        objects = observation.unflatten(-1, (n, self.scene.features)).detach()
+        state = self._state(observation)
+        toward = action[..., 2:] / action[..., 2:].norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        starts = pusher_start_compiled(self.sim, state.unsqueeze(-3).expand(*state.shape[:-2], n, n + 1, 6),
+                                       self._bodies(observation), toward.unsqueeze(-2).expand(*toward.shape[:-1], n, 2))
+        return (starts.to(action.dtype) - action[..., None, :2]).norm(dim=-1).argmin(-1)
+
+    def _state(self, observation: torch.Tensor) -> torch.Tensor:
+        """``(..., N + 1, 6)`` float64 states of the observed poses (the pusher's row and velocities zero)."""
+        objects = observation.detach().unflatten(-1, (self.scene.num_objects, self.scene.features)).double()
         pose = torch.cat([objects[..., :2], torch.atan2(objects[..., 3], objects[..., 2]).unsqueeze(-1)], -1)
-        state = F.pad(pose, (0, 3, 1, 0))  # (..., N + 1, 6): the pusher's row first, zero velocities
-        with torch.no_grad():
-            placed = pusher_start(self.sim, state, choice + 1, toward).to(observation.dtype)
-        centre = objects[..., :2].gather(-2, choice[..., None, None].expand(*choice.shape, 1, 2)).squeeze(-2)
-        behind = ((placed - centre) * toward.detach()).sum(-1, keepdim=True)  # α: negative
-        return centre + behind * toward
+        return F.pad(pose, (0, 3, 1, 0))
+
+    def _bodies(self, observation: torch.Tensor) -> torch.Tensor:
+        n = self.scene.num_objects
+        return torch.arange(1, n + 1).expand(*observation.shape[:-1], n)
 
 
 class ObjectCritic(nn.Module):

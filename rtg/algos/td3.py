@@ -132,7 +132,7 @@ class TD3Agent:
         batch.set("td_error", meta["td_error"].detach().max(0)[0].sqrt())  # TD3Loss gives δ² per critic
         self.steps += 1
         if self.steps % self.actor_delay == 0:
-            actor_loss, _ = self.loss.actor_loss(batch)
+            actor_loss = self._proposals_loss(batch) if self.proposer is not None else self.loss.actor_loss(batch)[0]
             offline = batch.get(SIDE_KEY, None)
             if self.bc_weight and offline is not None and (offline == OFFLINE).any():
                 actor_loss = self._with_behaviour_cloning(batch, actor_loss, offline == OFFLINE)
@@ -141,6 +141,23 @@ class TD3Agent:
             self.actor_optimizer.step()
             self.target_update.step()
         return float(critic_loss.detach())
+
+    @property
+    def proposer(self) -> ObjectActor | None:
+        """The object actor, whose every proposal the actor step trains (None: an actor of one action)."""
+        module = self.actor.module[0].module
+        return module if isinstance(module, ObjectActor) else None
+
+    def _proposals_loss(self, batch: TensorDict) -> torch.Tensor:
+        """The object actor's step on the batch's first ``B / N`` states (as many pushes as an actor of one push
+        is trained on): ``−mean Q1(s, a_i)`` over every object's proposal ``a_i`` (P-DQN's), and each score's
+        squared error against that value (no gradient to the critic's weights)."""
+        observation = batch["observation"][: -(-batch.batch_size[0] // self.proposer.scene.num_objects)]
+        proposals, scores = self.proposer.propose(observation)
+        qnet = self.loss.qvalue_network
+        with self.loss.qvalue_network_params.detach().unbind(0)[0].to_module(qnet):
+            value = qnet.module(observation.unsqueeze(-2).expand(*proposals.shape[:-1], -1), proposals).squeeze(-1)
+        return -value.mean() + (scores - value.detach()).pow(2).mean()
 
     @torch.no_grad()
     def _chain_values(self, batch: TensorDict) -> torch.Tensor:
@@ -164,8 +181,14 @@ class TD3Agent:
                                 ) -> torch.Tensor:
         """TD3+BC (Fujimoto & Gu, 2021): ``−λ Q(s, π(s)) + ‖(π(s) − a) / scale‖²`` on the offline rows, with
         ``λ = bc_weight / mean |Q|`` (``actor_loss`` is ``−mean Q``) and the action box's half widths as scale."""
-        action = self.actor(batch.select("observation").clone())["action"]
-        clone = (((action - batch["action"]) / self.action_scale) ** 2).sum(-1)[offline].mean()
+        if self.proposer is None:
+            action = self.actor(batch.select("observation").clone())["action"]
+        else:  # the proposal of the object the data's push was aimed at
+            observation = batch["observation"][offline]
+            aimed = self.proposer.aimed_object(observation, batch["action"][offline])
+            action = self.proposer.propose(observation)[0][torch.arange(len(aimed)), aimed]
+            offline = slice(None)
+        clone = (((action - batch["action"][offline]) / self.action_scale) ** 2).sum(-1).mean()
         return self.bc_weight / actor_loss.detach().abs().clamp_min(1e-6) * actor_loss + clone
 
     def state_dict(self) -> dict:

@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numba as nb
+import numpy as np
 import torch
 
 from rtg.sim.fast_push import drive_pusher_compiled
@@ -27,7 +29,7 @@ from rtg.sim.terms.body import damping, inertia
 
 __all__ = [
     "PUSH_BACKENDS", "PushResult", "compiled_applies", "push", "drive_pusher", "pusher_overlaps", "pusher_start",
-    "tracking_control",
+    "pusher_start_compiled", "tracking_control",
 ]
 
 _MAX_RAW = 10.0  # |raw control| at saturation: tanh(10) = 1 - 4e-9
@@ -191,6 +193,86 @@ def pusher_start(
     d_start[rows, 0, 3 * b] += 1.0  # start = x_body + α d
     d_start[rows, 1, 3 * b + 1] += 1.0
     return start.reshape(*lead, 2), d_start.reshape(*lead, 2, 3 * sim.num_bodies)
+
+
+def pusher_start_compiled(sim: Simulator, state: torch.Tensor, body: torch.Tensor, direction: torch.Tensor,
+                          clearance: float | None = None) -> torch.Tensor:
+    """:func:`pusher_start`'s α rule in numba, without derivatives: for large CPU batches (the TD3 object
+    actor places a push of every object of every state it sees), the same starts to round-off.
+
+    Example:
+        >>> import torch
+        >>> from rtg.sim import Scene, Simulator, regular_polygon, rectangle
+        >>> sim = Simulator(Scene([regular_polygon(12, 0.25, density=50.0), rectangle(1.0, 1.0)]))
+        >>> s = torch.zeros(2, 6, dtype=torch.float64)
+        >>> pusher_start_compiled(sim, s, torch.tensor(1), torch.tensor([1.0, 0.0])).tolist()
+        [-0.77, 0.0]
+    """
+    clearance = sim.params.contact_distance if clearance is None else float(clearance)
+    lead = state.shape[:-2]
+    st = sim.tensors
+    s = state.detach().reshape(-1, sim.num_bodies, 6).to("cpu", torch.float64)
+    d = direction.detach().reshape(-1, 2).to("cpu", torch.float64)
+    b = torch.as_tensor(body).expand(lead).reshape(-1).cpu()
+    if d.shape[0] != s.shape[0]:
+        raise ValueError(f"direction must have the state's leading shape {tuple(lead)}, got {tuple(direction.shape)}")
+    pusher = st.vertices[0][st.vertex_mask[0]].cpu().double()
+    pusher_axes = edge_normals(pusher, torch.ones(pusher.shape[0], dtype=torch.bool))
+    verts, mask = st.vertices[1:].cpu().double(), st.vertex_mask[1:].cpu()
+    alpha = _alpha_rule(s.numpy(), b.numpy(), d.numpy(), pusher.numpy(), pusher_axes.numpy(), verts.numpy(),
+                        edge_normals(verts, mask).numpy(), mask.sum(-1).numpy(), clearance)
+    start = s[torch.arange(s.shape[0]), b, :2] + torch.from_numpy(alpha)[:, None] * d
+    return start.to(state.device, state.dtype).reshape(*lead, 2)
+
+
+@nb.njit(parallel=True, cache=True)
+def _alpha_rule(s, body, d, pusher, pusher_axes, verts, normals, counts, clearance):  # pragma: no cover (compiled)
+    """Per row, :func:`pusher_start`'s α: each body's interval of α where the pusher (at ``x_body + α d``) is
+    within ``clearance`` of it, by the separating axes of both polygons; from α = 0, the lower end of any
+    interval that holds α, until none does."""
+    rows, k_bodies, p_axes = s.shape[0], verts.shape[0], pusher_axes.shape[0]
+    alpha = np.zeros(rows)
+    for r in nb.prange(rows):
+        lo, hi = np.empty(k_bodies), np.empty(k_bodies)
+        ox, oy = s[r, body[r], 0], s[r, body[r], 1]
+        dx, dy = d[r, 0], d[r, 1]
+        for k in range(k_bodies):
+            c, sn, tx, ty = math.cos(s[r, k + 1, 2]), math.sin(s[r, k + 1, 2]), s[r, k + 1, 0], s[r, k + 1, 1]
+            low, high = -np.inf, np.inf
+            for a in range(p_axes + counts[k]):
+                if a < p_axes:
+                    nx, ny = pusher_axes[a, 0], pusher_axes[a, 1]
+                else:
+                    bx, by = normals[k, a - p_axes, 0], normals[k, a - p_axes, 1]
+                    nx, ny = c * bx - sn * by, sn * bx + c * by
+                o_min, o_max = np.inf, -np.inf
+                for v in range(counts[k]):
+                    wx, wy = c * verts[k, v, 0] - sn * verts[k, v, 1] + tx, sn * verts[k, v, 0] + c * verts[k, v, 1] + ty
+                    proj = wx * nx + wy * ny
+                    o_min, o_max = min(o_min, proj), max(o_max, proj)
+                p_min, p_max = np.inf, -np.inf
+                for v in range(pusher.shape[0]):
+                    proj = pusher[v, 0] * nx + pusher[v, 1] * ny
+                    p_min, p_max = min(p_min, proj), max(p_max, proj)
+                base, dn = ox * nx + oy * ny, dx * nx + dy * ny
+                lo_num, hi_num = o_min - clearance - p_max - base, o_max + clearance - p_min - base
+                if abs(dn) > 1e-12:
+                    a1, a2 = lo_num / dn, hi_num / dn
+                    low, high = max(low, min(a1, a2)), min(high, max(a1, a2))
+                elif not (lo_num < 0 < hi_num):  # parallel to this axis and apart along it: never within reach
+                    low, high = np.inf, -np.inf
+            lo[k], hi[k] = low, high
+        at = 0.0
+        for _ in range(k_bodies + 1):
+            lowest, inside = np.inf, False
+            for k in range(k_bodies):
+                if lo[k] < at < hi[k]:
+                    inside, lowest = True, min(lowest, lo[k])
+            if not inside:
+                break
+            at = lowest
+        alpha[r] = at
+    return alpha
 
 
 def tracking_control(sim: Simulator, state: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

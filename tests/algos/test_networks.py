@@ -78,7 +78,7 @@ def test_bfloat16_hidden_layers_track_float32_and_keep_float32_values(architectu
         make_dqn(env, 0.8, precision="float16")
 
 
-def test_object_actor_starts_its_push_behind_one_object_where_the_alpha_rule_does_clear_of_every_body():
+def test_object_actor_pushes_its_top_scoring_object_from_where_the_alpha_rule_starts_clear_of_every_body():
     from rtg.algos.networks import ObjectActor
     from rtg.sim import pusher_start
     from rtg.sim.push import pusher_overlaps
@@ -92,7 +92,10 @@ def test_object_actor_starts_its_push_behind_one_object_where_the_alpha_rule_doe
     start, push = action[:, :2].detach().double(), action[:, 2:].detach().double()
     length = push.norm(dim=-1)
     assert length.max() <= env.push_stride + 1e-6 and length.min() >= 0.5 * env.push_stride - 1e-6  # travel (0.5, 1)
-    best = actor.scene.output(actor.scene.hidden(obs)).unflatten(-1, (6, 3))[..., 0].argmax(-1)
+    proposals, scores = actor.propose(obs)
+    best = scores.argmax(-1)
+    assert torch.equal(action, proposals[torch.arange(128), best])  # the top-scoring object's proposal
+    assert torch.equal(actor.aimed_object(obs.repeat_interleave(6, 0), proposals.flatten(0, 1)).view(128, 6), torch.arange(6).expand(128, 6))
     centre = state[torch.arange(128), best + 1, :2]
     toward = push / length[:, None]
     offset = start - centre
@@ -109,8 +112,8 @@ def test_object_actor_starts_its_push_behind_one_object_where_the_alpha_rule_doe
     assert inside.float().mean() > 0.9 and not overlaps(start)[inside].any()
     rule = pusher_start(env.sim, state, best + 1, toward)  # (tested against the exact geometry in tests/sim)
     torch.testing.assert_close(start[inside], rule[inside], atol=1e-5, rtol=0)
-    action.sum().backward()
-    head = actor.scene.head[-1].weight.grad  # rows 0, 1, 2 of the last layer: the scores, angles, lengths
+    (proposals.sum() + scores.sum()).backward()
+    head = actor.scene.head[-1].weight.grad  # rows 0, 1, 2 of the last layer: the angles, lengths, scores
     assert all(head[row].abs().sum() > 0 for row in range(3))
     with pytest.raises(ValueError, match="num_objects"):
         ObjectActor(5, env.sim, env.workspace, env.push_stride)

@@ -133,3 +133,29 @@ def test_the_object_actors_exploration_and_target_smoothing_perturb_the_push_not
     with torch.no_grad():
         moved = plain.policy(td.clone())["action"] - plain.actor(td.clone())["action"]
     assert moved[:, :2].abs().min() > 0 and plain.loss.policy_noise == 0.2
+
+
+def test_the_object_actors_step_raises_the_critics_value_of_every_proposal_and_fits_the_scores_to_it():
+    torch.manual_seed(0)
+    env = rtg.make_env("artmanip", num_envs=60, seed=0, action_mode="continuous")
+    agent = make_td3(env, gamma=0.95, lr=1e-2, num_cells=(32,), architecture="objects", value_transform="log")
+    batch = TensorDict({"observation": env.reset()["observation"]}, [60])
+    observation = batch["observation"][:10]  # the step's B / N states
+
+    def measure():
+        with torch.no_grad():
+            proposals, scores = agent.proposer.propose(observation)
+            qnet = agent.loss.qvalue_network
+            with agent.loss.qvalue_network_params.unbind(0)[0].to_module(qnet):
+                value = qnet.module(observation.unsqueeze(-2).expand(-1, 6, -1), proposals).squeeze(-1)
+        return float(value.mean()), float((scores - value).pow(2).mean())
+
+    critic = agent.loss.qvalue_network_params.clone()
+    (value0, error0) = measure()
+    for _ in range(60):
+        agent.actor_optimizer.zero_grad()
+        agent._proposals_loss(batch).backward()
+        agent.actor_optimizer.step()
+    (value1, error1) = measure()
+    assert value1 > value0 and error1 < 0.1 * error0, (value0, value1, error0, error1)
+    assert (agent.loss.qvalue_network_params == critic).all()  # the critics are not the actor step's to change

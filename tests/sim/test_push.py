@@ -10,6 +10,7 @@ from rtg.sim import Scene, Simulator, drive_pusher, polygons_overlap, push, push
 
 from rtg.sim.catalog import hinged_chain, mixed_scene
 from rtg.sim.placement import hinge_separation, overlapping_pairs, random_placements
+from rtg.sim.push import pusher_start_compiled
 
 f64 = torch.float64
 
@@ -31,14 +32,15 @@ def test_centred_push_moves_object_along_the_push_direction(shape, angle):
     assert out.converged and out.valid
 
 
-def test_placement_is_the_largest_negative_alpha_with_clearance():
+@pytest.mark.parametrize("place", [pusher_start, pusher_start_compiled])
+def test_placement_is_the_largest_negative_alpha_with_clearance(place):
     sim = Simulator(mixed_scene())
     gen = torch.Generator().manual_seed(0)
     s = random_placements(sim, 64, gen, half_width=2.4)  # crowded: other bodies often block the way
     body = torch.randint(1, 7, (64,), generator=gen)
     angle = torch.randint(0, 8, (64,), generator=gen).to(f64) * math.pi / 4
     d = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
-    start = pusher_start(sim, s, body, d)
+    start = place(sim, s, body, d)
     alpha = ((start - s[torch.arange(64), body, :2]) * d).sum(-1)
     assert (alpha < 0).all()
     clearance = sim.params.contact_distance
@@ -57,6 +59,22 @@ def test_placement_is_the_largest_negative_alpha_with_clearance():
     for frac in torch.linspace(0.02, 0.98, 25, dtype=f64):
         a = alpha * frac
         assert blocked(a).all()
+
+
+@pytest.mark.parametrize("scene", ["mixed", "chain"])
+def test_the_compiled_alpha_rule_places_the_pusher_where_the_torch_one_does(scene):
+    sim = rtg.make_env("artmanip").sim if scene == "chain" else Simulator(mixed_scene())
+    gen = torch.Generator().manual_seed(2)
+    s = random_placements(sim, 256, gen, half_width=2.4) if scene == "mixed" else \
+        rtg.make_env("artmanip").task.sample_initial_states(256, gen)
+    s[..., 2] += torch.rand(s.shape[:-1], generator=gen, dtype=f64) * (scene == "mixed")  # turned bodies
+    body = torch.randint(1, sim.num_bodies, (4, 64), generator=gen)
+    angle = torch.rand(4, 64, generator=gen, dtype=f64) * 2 * math.pi  # any direction, not only the 8
+    d = torch.stack([torch.cos(angle), torch.sin(angle)], -1)
+    s = s.view(4, 64, *s.shape[1:])
+    torch.testing.assert_close(pusher_start_compiled(sim, s, body, d), pusher_start(sim, s, body, d),
+                               atol=1e-12, rtol=0)
+    assert pusher_start_compiled(sim, s.float(), body, d.float()).dtype == torch.float32
 
 
 def test_start_jacobian_matches_central_differences_in_crowded_scenes():
