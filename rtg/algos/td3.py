@@ -181,14 +181,14 @@ class TD3Agent:
                                 ) -> torch.Tensor:
         """TD3+BC (Fujimoto & Gu, 2021): ``−λ Q(s, π(s)) + ‖(π(s) − a) / scale‖²`` on the offline rows, with
         ``λ = bc_weight / mean |Q|`` (``actor_loss`` is ``−mean Q``) and the action box's half widths as scale."""
+        data = batch["action"][offline]
         if self.proposer is None:
-            action = self.actor(batch.select("observation").clone())["action"]
+            action = self.actor(batch.select("observation").clone())["action"][offline]
         else:  # the proposal of the object the data's push was aimed at
             observation = batch["observation"][offline]
-            aimed = self.proposer.aimed_object(observation, batch["action"][offline])
+            aimed = self.proposer.aimed_object(observation, data)
             action = self.proposer.propose(observation)[0][torch.arange(len(aimed)), aimed]
-            offline = slice(None)
-        clone = (((action - batch["action"][offline]) / self.action_scale) ** 2).sum(-1).mean()
+        clone = (((action - data) / self.action_scale) ** 2).sum(-1).mean()
         return self.bc_weight / actor_loss.detach().abs().clamp_min(1e-6) * actor_loss + clone
 
     def state_dict(self) -> dict:

@@ -159,3 +159,32 @@ def test_the_object_actors_step_raises_the_critics_value_of_every_proposal_and_f
     (value1, error1) = measure()
     assert value1 > value0 and error1 < 0.1 * error0, (value0, value1, error0, error1)
     assert (agent.loss.qvalue_network_params == critic).all()  # the critics are not the actor step's to change
+
+
+def test_td3_bc_pulls_the_proposal_of_the_object_the_datas_push_aims_at_toward_that_push():
+    from rtg.data.mixed import OFFLINE, ONLINE
+    from rtg.search import sample_pushes
+    from rtg.sim import pusher_start
+
+    torch.manual_seed(0)
+    env = rtg.make_env("artmanip", num_envs=64, seed=0, action_mode="continuous")
+    td = env.reset()
+    body, displacement = sample_pushes(64, env, torch.Generator().manual_seed(0))  # pushes as the RTG data's
+    start = pusher_start(env.sim, td["state"], body, displacement / displacement.norm(dim=-1, keepdim=True))
+    batch = TensorDict({"observation": td["observation"], "action": torch.cat([start, displacement], -1).float(),
+                        "side": torch.tensor([OFFLINE, ONLINE]).repeat(32)}, [64])
+    offline = batch["side"] == OFFLINE
+    agent = make_td3(env, 0.95, 1e-3, num_cells=(32,), bc_weight=0.05, architecture="objects", value_transform="log")
+    assert torch.equal(agent.proposer.aimed_object(batch["observation"], batch["action"]), body - 1)
+
+    def miss(rows):  # the aimed object's proposal against the data's push, in half widths of the action box
+        with torch.no_grad():
+            proposal = agent.proposer.propose(batch["observation"])[0][torch.arange(64), body - 1]
+        return float((((proposal - batch["action"]) / agent.action_scale) ** 2).sum(-1)[rows].mean())
+
+    before = miss(offline), miss(~offline)
+    for _ in range(150):
+        agent.actor_optimizer.zero_grad()
+        agent._with_behaviour_cloning(batch, agent._proposals_loss(batch), offline).backward()
+        agent.actor_optimizer.step()
+    assert miss(offline) < 0.3 * before[0] and miss(offline) < miss(~offline)
