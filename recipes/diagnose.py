@@ -37,8 +37,7 @@ from tensordict import TensorDict
 import rtg
 from rtg.algos import TABLE2_GAMMA, LogValueDQNLoss, home_directions, make_dqn, make_td3
 from rtg.search import load_dataset, pushes_to_goal
-from rtg.sim import pusher_start
-from rtg.sim.push import pusher_overlaps
+from rtg.sim.push import aimed_body, pusher_overlaps
 
 PUSH_COUNTS = (1, 2, 4, 8, 16)  # TD3: the RTG states probed, by pushes to the goal along their chain
 
@@ -142,21 +141,10 @@ def critic_preference(agent, sim, data: TensorDict) -> dict:
                  for name, a in (("data", data["action"]), ("actor", actor_action))}
     if agent.log_values:
         value = {k: v.exp() for k, v in value.items()}
-    same = pushed_object(sim, data["state"], actor_action) == pushed_object(sim, data["state"], data["action"])
+    same = aimed_body(sim, data["state"], actor_action) == aimed_body(sim, data["state"], data["action"])
     return {"q_data": float(value["data"].mean()), "q_actor": float(value["actor"].mean()),
             "actor_rated_higher": float((value["actor"] > value["data"]).double().mean()),
             "actor_pushes_the_datas_object": float(same.double().mean())}
-
-
-def pushed_object(sim, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """``(B,)``: the object (0-based) whose α-rule start (``rtg.sim.pusher_start``) along each continuous
-    push's direction is nearest its start: the object an object-relative push (the data's, the object
-    actor's) was aimed at."""
-    n = sim.num_bodies - 1
-    direction = action[:, 2:].to(state) / action[:, 2:].to(state).norm(dim=-1, keepdim=True)
-    starts = pusher_start(sim, state[:, None].expand(-1, n, -1, -1), torch.arange(1, n + 1).expand(len(state), n),
-                          direction[:, None].expand(-1, n, -1))
-    return (starts - action[:, None, :2].to(state)).norm(dim=-1).argmin(-1)
 
 
 def diagnose_td3(args, ckpt: dict, gamma: float) -> dict:

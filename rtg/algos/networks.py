@@ -15,7 +15,7 @@ from torch.nn import functional as F
 
 from rtg.envs.dynamics import DIRECTIONS
 from rtg.sim import Simulator
-from rtg.sim.push import pusher_start_compiled
+from rtg.sim.push import aimed_body, pusher_start_compiled
 
 __all__ = ["BFloat16Hidden", "ObjectActor", "ObjectCritic", "ObjectQNetwork"]
 
@@ -180,14 +180,8 @@ class ObjectActor(nn.Module):
         return torch.cat([start, displacement], -1), out[..., 2]
 
     def aimed_object(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``(...)``: the object (0-based) whose α-rule start along each push's direction is nearest its
-        start: the object that an object-relative push (the RTG data's, this actor's) was aimed at."""
-        n = self.scene.num_objects
-        state = self._state(observation)
-        toward = action[..., 2:] / action[..., 2:].norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        starts = pusher_start_compiled(self.sim, state.unsqueeze(-3).expand(*state.shape[:-2], n, n + 1, 6),
-                                       self._bodies(observation), toward.unsqueeze(-2).expand(*toward.shape[:-1], n, 2))
-        return (starts.to(action.dtype) - action[..., None, :2]).norm(dim=-1).argmin(-1)
+        """``(...)``: the object (0-based) that each push ``(..., 4)`` aims at (:func:`rtg.sim.push.aimed_body`)."""
+        return aimed_body(self.sim, self._state(observation), action) - 1
 
     def _state(self, observation: torch.Tensor) -> torch.Tensor:
         """``(..., N + 1, 6)`` float64 states of the observed poses (the pusher's row and velocities zero)."""

@@ -28,7 +28,7 @@ from rtg.sim.simulator import Simulator
 from rtg.sim.terms.body import damping, inertia
 
 __all__ = [
-    "PUSH_BACKENDS", "PushResult", "compiled_applies", "push", "drive_pusher", "pusher_overlaps", "pusher_start",
+    "PUSH_BACKENDS", "PushResult", "aimed_body", "compiled_applies", "push", "drive_pusher", "pusher_overlaps", "pusher_start",
     "pusher_start_compiled", "tracking_control",
 ]
 
@@ -223,6 +223,26 @@ def pusher_start_compiled(sim: Simulator, state: torch.Tensor, body: torch.Tenso
                         edge_normals(verts, mask).numpy(), mask.sum(-1).numpy(), clearance)
     start = s[torch.arange(s.shape[0]), b, :2] + torch.from_numpy(alpha)[:, None] * d
     return start.to(state.device, state.dtype).reshape(*lead, 2)
+
+
+def aimed_body(sim: Simulator, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """``(...)``: the body (1 = the first object) whose α-rule start along each continuous push's direction
+    is nearest its start: the object that an object-relative push (the continuous RTG data's, the TD3
+    object actor's) was aimed at.
+
+    Example:
+        >>> import torch
+        >>> from rtg.sim import Scene, Simulator, regular_polygon, rectangle
+        >>> sim = Simulator(Scene([regular_polygon(12, 0.25, density=50.0), rectangle(1.0, 1.0), rectangle(1.0, 1.0)]))
+        >>> s = torch.zeros(3, 6, dtype=torch.float64); s[2, 0] = 3.0
+        >>> aimed_body(sim, s, torch.tensor([2.23, 0.0, 1.0, 0.0], dtype=torch.float64)).item()
+        2
+    """
+    n, lead = sim.num_bodies - 1, state.shape[:-2]
+    toward = action[..., 2:] / action[..., 2:].norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    starts = pusher_start_compiled(sim, state.unsqueeze(-3).expand(*lead, n, n + 1, 6),
+                                   torch.arange(1, n + 1).expand(*lead, n), toward.unsqueeze(-2).expand(*lead, n, 2))
+    return (starts.to(action.dtype) - action[..., None, :2]).norm(dim=-1).argmin(-1) + 1
 
 
 @nb.njit(parallel=True, cache=True)
