@@ -83,10 +83,13 @@ PRESETS = {
     "best": {"ddqn": {"value_transform": "log", "network": "objects", "hidden": "32", "lr": 5e-5},
              "dqn": {"value_transform": "none", "network": "objects", "hidden": "32", "lr": 5e-5},
              # (TD3's own learning rate, Fujimoto et al.: at Table 2's 5e-5 its critic had fitted the RTG
-             # data's terminal pushes to Q 0.24 of 1 after 6k steps)
-             "td3": {"value_transform": "log", "network": "objects", "hidden": "64", "lr": 3e-4}},
+             # data's terminal pushes to Q 0.24 of 1 after 6k steps; chain targets and TD3+BC where the RTG
+             # chains are the offline data: results/README.md, Figure 7)
+             "td3": {"value_transform": "log", "network": "objects", "hidden": "64", "lr": 3e-4,
+                     "chain_targets": True, "bc_weight": 2.5}},
     "paper": {"ddqn": PAPER_LEARNER, "dqn": PAPER_LEARNER, "td3": PAPER_LEARNER},
 }
+ON_CHAINS = {"chain_targets": False, "bc_weight": 0.0}  # what every run but those on the RTG chains (Method.chains) has
 
 
 @dataclass(frozen=True)
@@ -162,7 +165,7 @@ class Config:
     value_transform: str | None = None  # "none" | "log": DDQN (rtg.algos.LogValueDQNLoss) or TD3's critics learn log Q; None: the preset's
     floor_pushes: int = 0  # log Q: values below gamma^floor_pushes are not told apart (0: the horizon)
     return_bound: bool = False  # RTG rows learn toward at least the return of their replayed chain (log Q only)
-    chain_targets: bool = False  # TD3, log Q: RTG rows back up from the better of the chain's next push and the actor's
+    chain_targets: bool | None = None  # TD3, log Q: RTG rows back up from the better of the chain's next push and the actor's; None: the preset's
     priority_alpha: float = 0.6  # PER exponent of both replay sides (0: uniform sampling)
     priority_beta: float = 0.4  # PER importance-weight exponent
     offline_fraction: float = 0.5
@@ -180,7 +183,7 @@ class Config:
     network: str | None = None  # "mlp" (the paper's) | "objects" (one head shared by all objects; TD3: the object actor and critic); None: the preset's
     layer_norm: bool = False  # DQN / DDQN: LayerNorm after every hidden layer (RLPD's critic; not in the paper)
     precision: str = "auto"  # DQN / DDQN: "auto" | "float32" | "bfloat16" (hidden layers in bf16, output layer f32)
-    bc_weight: float = 0.0  # TD3: > 0 adds TD3+BC's cloning term on the offline rows (2.5 in Fujimoto & Gu; not in the paper)
+    bc_weight: float | None = None  # TD3: > 0 adds TD3+BC's cloning term on the offline rows (2.5 in Fujimoto & Gu; not in the paper); None: the preset's
     out: str = "results"
     tag: str = ""  # appended to the run's folder name (letters, digits, '.', '_', '-')
     stop_after: int = 0  # >0: stop at the first checkpoint past this many interactions (rerun to resume)
@@ -193,9 +196,10 @@ class Config:
             raise ValueError(f"--preset must be one of {tuple(PRESETS)}, got {self.preset!r}")
         plain = self.method in METHOD and not METHOD[self.method].interacts
         learner = PAPER_LEARNER if plain else PRESETS[self.preset].get(self.algo, PAPER_LEARNER)
-        for name, value in learner.items():
+        chains = self.method in METHOD and METHOD[self.method].chains
+        for name, value in (ON_CHAINS | learner).items():
             if getattr(self, name) is None:
-                setattr(self, name, value)
+                setattr(self, name, value if chains or name not in ON_CHAINS else ON_CHAINS[name])
 
 
 def parse(argv: list[str] | None = None) -> Config:
@@ -203,8 +207,9 @@ def parse(argv: list[str] | None = None) -> Config:
     for f in dataclasses.fields(Config):
         kind = f.type if isinstance(f.type, type) else eval(f.type)  # noqa: S307 (field annotations only)
         kind = next(k for k in typing.get_args(kind) if k is not type(None)) if typing.get_args(kind) else kind
-        if kind is bool:
-            parser.add_argument(f"--{f.name.replace('_', '-')}", action="store_true")
+        if kind is bool:  # (a preset's switch, None by default, can be turned off: --no-<name>)
+            parser.add_argument(f"--{f.name.replace('_', '-')}", default=f.default,
+                                action=argparse.BooleanOptionalAction if f.default is None else "store_true")
         else:
             parser.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default, help="(default: %(default)s)")
     try:

@@ -170,6 +170,12 @@ def test_presets_fill_the_learner_options_left_open_and_a_saved_run_is_compared_
     assert learner(recipe.Config(algo="td3")) == ("log", "objects", "64")  # log-Q critics, object actor and critic
     assert recipe.Config(algo="td3").lr == 3e-4 and recipe.Config().lr == recipe.Config(preset="paper", algo="td3").lr \
         == 5e-5 and recipe.Config(algo="td3", lr=1e-3).lr == 1e-3
+    # chain targets and TD3+BC: the best TD3's on the RTG chains only; a flag turns them off
+    on_chains = lambda cfg: (cfg.chain_targets, cfg.bc_weight)  # noqa: E731
+    assert on_chains(recipe.Config(algo="td3")) == (True, 2.5)
+    assert on_chains(recipe.Config(algo="td3", method="vanilla")) == on_chains(recipe.Config(algo="td3", method="random")) \
+        == on_chains(recipe.Config(algo="td3", preset="paper")) == on_chains(recipe.Config()) == (False, 0.0)
+    assert on_chains(recipe.parse(["--algo", "td3", "--no-chain-targets", "--bc-weight", "0"])) == (False, 0.0)
     with pytest.raises(ValueError, match="--preset must be one of"):
         recipe.Config(preset="fast")
     # a run saved before presets existed (explicit learner options, no preset) is the same run as its preset's
