@@ -245,15 +245,15 @@ def aimed_body(sim: Simulator, state: torch.Tensor, action: torch.Tensor) -> tor
     return (starts.to(action.dtype) - action[..., None, :2]).norm(dim=-1).argmin(-1) + 1
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(cache=True)  # (serial: it runs between torch's multithreaded matrix products, not beside them)
 def _alpha_rule(s, body, d, pusher, pusher_axes, verts, normals, counts, clearance):  # pragma: no cover (compiled)
     """Per row, :func:`pusher_start`'s α: each body's interval of α where the pusher (at ``x_body + α d``) is
     within ``clearance`` of it, by the separating axes of both polygons; from α = 0, the lower end of any
     interval that holds α, until none does."""
     rows, k_bodies, p_axes = s.shape[0], verts.shape[0], pusher_axes.shape[0]
     alpha = np.zeros(rows)
-    for r in nb.prange(rows):
-        lo, hi = np.empty(k_bodies), np.empty(k_bodies)
+    lo, hi = np.empty(k_bodies), np.empty(k_bodies)
+    for r in range(rows):
         ox, oy = s[r, body[r], 0], s[r, body[r], 1]
         dx, dy = d[r, 0], d[r, 1]
         for k in range(k_bodies):
