@@ -279,6 +279,11 @@ def validate(cfg: Config) -> None:
                          "no gradient step would be taken and nothing evaluated")
 
 
+def dataset_path(options: dict) -> str:
+    """A run's RTG dataset: ``--dataset``, or by default ``data/<task>`` (``data/<task>-continuous`` for TD3)."""
+    return options.get("dataset") or f"data/{options['task']}" + "-continuous" * (options["algo"] == "td3")
+
+
 def differing_options(saved: dict, cfg: Config) -> list[str]:
     """The options in which a saved run's config differs from ``cfg`` (options added since take their
     defaults). What does not change what is learned may differ: where the run stops (``stop_after``),
@@ -286,7 +291,10 @@ def differing_options(saved: dict, cfg: Config) -> list[str]:
     and the preset (the learner options it fills in are compared themselves)."""
     saved = {k: None if k in LEGACY_DEFAULTS and v == LEGACY_DEFAULTS[k] else v for k, v in saved.items()}
     saved = dataclasses.asdict(Config()) | saved
-    return [f"--{k.replace('_', '-')} {saved[k]!r} (now {v!r})" for k, v in dataclasses.asdict(cfg).items()
+    now = dataclasses.asdict(cfg)
+    reads = METHOD[cfg.method].reads_dataset  # (the default dataset, named or not, is one; a method without any none)
+    saved["dataset"], now["dataset"] = (dataset_path(saved), dataset_path(now)) if reads else (None, None)
+    return [f"--{k.replace('_', '-')} {saved[k]!r} (now {v!r})" for k, v in now.items()
             if k not in ("stop_after", "out", "tag", "wandb", "preset") and saved.get(k) != v]
 
 
@@ -355,7 +363,7 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
         data = scripted_transitions(cfg.task, cfg.dataset_transitions, seed=cfg.seed)
         dataset_id = {"scripted": cfg.dataset_transitions}
     if method.reads_dataset:
-        path = Path(cfg.dataset or f"data/{cfg.task}" + "-continuous" * (mode == "continuous"))
+        path = Path(dataset_path(dataclasses.asdict(cfg)))
         if not (path / "metadata.json").exists():
             generate_dataset(path, cfg.task, cfg.dataset_transitions, seed=cfg.seed, action_mode=mode)
         elif not is_complete(meta := read_metadata(path, cfg.task, mode)):  # an interrupted generation: finish it

@@ -178,6 +178,13 @@ def test_presets_fill_the_learner_options_left_open_and_a_saved_run_is_compared_
     assert on_chains(recipe.parse(["--algo", "td3", "--no-chain-targets", "--bc-weight", "0"])) == (False, 0.0)
     with pytest.raises(ValueError, match="--preset must be one of"):
         recipe.Config(preset="fast")
+    # the default dataset named or not is one dataset; a method that reads none is not told apart by it
+    unnamed = recipe.dataclasses.asdict(recipe.Config(algo="td3"))
+    assert recipe.differing_options(unnamed, recipe.Config(algo="td3", dataset="data/gathering-continuous")) == []
+    assert recipe.differing_options(unnamed, recipe.Config(algo="td3", dataset="data/other")) == [
+        "--dataset 'data/gathering-continuous' (now 'data/other')"]
+    assert recipe.differing_options(recipe.dataclasses.asdict(recipe.Config(method="vanilla")),
+                                    recipe.Config(method="vanilla", dataset="data/other")) == []
     # a run saved before presets existed (explicit learner options, no preset) is the same run as its preset's
     paper = recipe.Config(preset="paper")
     saved = {k: v for k, v in recipe.dataclasses.asdict(paper).items() if k != "preset"}
