@@ -138,9 +138,8 @@ def pusher_start(
     rows = torch.arange(s.shape[0], device=s.device)
     origin = s[rows, b, :2]  # (B, 2)
     pusher = st.vertices[0][st.vertex_mask[0]]  # (Vp, 2), orientation 0
-    width = int(st.vertex_mask[1:].sum(-1).max())  # (the padding beyond every body's own vertices holds none)
-    others = transform_points(st.vertices[1:, :width], s[:, 1:, :3])  # (B, K, V, 2)
-    mask = st.vertex_mask[1:, :width]  # (K, V)
+    others = transform_points(st.vertices[1:], s[:, 1:, :3])  # (B, K, V, 2)
+    mask = st.vertex_mask[1:]  # (K, V)
     pusher_axes = edge_normals(pusher, torch.ones(pusher.shape[0], dtype=torch.bool, device=pusher.device))
     axes = torch.cat([pusher_axes.expand(*others.shape[:2], -1, -1), edge_normals(others, mask)], -2)
     proj_p = torch.einsum("vd,bkad->bkav", pusher, axes)
