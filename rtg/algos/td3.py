@@ -94,8 +94,8 @@ class LogValueTD0(TD0Estimator):
 
 @dataclass
 class TD3Agent:
-    """Actor, twin critics, their targets and optimisers; the actor is updated every ``actor_delay`` steps.
-    With ``chain_targets``, rows that hold an RTG chain's next push (``("next", "chain_action")``) are
+    """Actor, twin critics, their targets and optimisers; the actor is updated every ``actor_delay`` steps
+    (the object actor's every proposal and score: :meth:`_proposals_loss`). With ``chain_targets``, rows that hold an RTG chain's next push (``("next", "chain_action")``) are
     backed up from the better of it and the target actor's push (:class:`LogValueTD0`)."""
 
     actor: TensorDictSequential
@@ -180,7 +180,8 @@ class TD3Agent:
     def _with_behaviour_cloning(self, batch: TensorDict, actor_loss: torch.Tensor, offline: torch.Tensor
                                 ) -> torch.Tensor:
         """TD3+BC (Fujimoto & Gu, 2021): ``−λ Q(s, π(s)) + ‖(π(s) − a) / scale‖²`` on the offline rows, with
-        ``λ = bc_weight / mean |Q|`` (``actor_loss`` is ``−mean Q``) and the action box's half widths as scale."""
+        ``λ = bc_weight / mean |Q|`` (``actor_loss`` is ``−mean Q``) and the action box's half widths as scale;
+        for the object actor, π(s) is the proposal of the object that the data's push ``a`` aims at."""
         data = batch["action"][offline]
         if self.proposer is None:
             action = self.actor(batch.select("observation").clone())["action"][offline]
@@ -215,8 +216,9 @@ def make_td3(env: PushEnv, gamma: float, lr: float = 3e-4, num_cells=(256, 256),
     0 is plain TD3, the paper's. ``architecture``: ``"mlp"`` (the paper's: MLPs of ``num_cells`` over the
     flat observation and action) or ``"objects"`` (:class:`~rtg.algos.networks.ObjectActor` and
     :class:`~rtg.algos.networks.ObjectCritic` of width ``num_cells[0]``: pushes proposed by, and valued
-    from, each object; its exploration and target-smoothing noise perturb the displacement only). ``value_transform``: ``"none"`` (the paper's TD3) or ``"log"`` (the critics learn
-    log Q, :class:`LogValueTD0`, starting at the floor ``floor_pushes · log γ``; 0: the env's horizon).
+    from, each object; its exploration and target-smoothing noise perturb the displacement only).
+    ``value_transform``: ``"none"`` (the paper's TD3) or ``"log"`` (the critics learn log Q,
+    :class:`LogValueTD0`, starting at the floor ``floor_pushes · log γ``; 0: the env's horizon).
     ``chain_targets`` (log critics only): rows with an RTG chain's next push (``("next", "chain_action")``,
     :func:`chain_actions`) back up from the better of it and the target actor's push (not in the paper).
 
