@@ -430,8 +430,9 @@ def main() -> None:
             argv = [sys.executable, str(RECIPES / "train.py")]
             for f in dataclasses.fields(Config):
                 value = getattr(cfg, f.name)
-                if value != f.default:
-                    argv += [f"--{f.name.replace('_', '-')}"] + ([] if isinstance(value, bool) else [str(value)])
+                if value != f.default:  # (a switch whose default is None, the preset's, has a --no- form)
+                    flag = f.name.replace('_', '-')
+                    argv += [f"--{'no-' * (not value)}{flag}"] if isinstance(value, bool) else [f"--{flag}", str(value)]
             log = args.out / "logs" / run.learner / run.task / f"{run.name}-seed{run.seed}.log"
             log.parent.mkdir(parents=True, exist_ok=True)
             if args.backend == "ray":
