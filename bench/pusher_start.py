@@ -48,7 +48,7 @@ def main() -> None:
             for _ in range(args.rounds):
                 for name, place in (("torch", pusher_start), ("numba", pusher_start_compiled)):
                     tic = time.perf_counter()
-                    start = place(env.sim, state, body, direction)
+                    place(env.sim, state, body, direction)
                     times[name].append(time.perf_counter() - tic)
             gap = float((pusher_start(env.sim, state, body, direction)
                          - pusher_start_compiled(env.sim, state, body, direction)).abs().max())

@@ -15,7 +15,7 @@ from torch.nn import functional as F
 
 from rtg.envs.dynamics import DIRECTIONS
 from rtg.sim import Simulator
-from rtg.sim.push import aimed_body, pusher_start_compiled
+from rtg.sim.push import aimed_body, object_starts
 
 __all__ = ["BFloat16Hidden", "ObjectActor", "ObjectCritic", "ObjectQNetwork"]
 
@@ -173,8 +173,7 @@ class ObjectActor(nn.Module):
         displacement = (self.stride * (low + (high - low) * torch.sigmoid(out[..., 1]))).unsqueeze(-1) * toward
         state = self._state(observation)
         centre = state[..., 1:, :2].to(observation.dtype)
-        placed = pusher_start_compiled(self.sim, state.unsqueeze(-3).expand(*state.shape[:-2], n, n + 1, 6),
-                                       self._bodies(observation), toward).to(observation.dtype)
+        placed = object_starts(self.sim, state, toward).to(observation.dtype)
         behind = ((placed - centre) * toward.detach()).sum(-1, keepdim=True)  # α (negative), held
         start = (centre + behind * toward).clamp(-self.workspace, self.workspace)
         return torch.cat([start, displacement], -1), out[..., 2]
@@ -188,10 +187,6 @@ class ObjectActor(nn.Module):
         objects = observation.detach().unflatten(-1, (self.scene.num_objects, self.scene.features)).double()
         pose = torch.cat([objects[..., :2], torch.atan2(objects[..., 3], objects[..., 2]).unsqueeze(-1)], -1)
         return F.pad(pose, (0, 3, 1, 0))
-
-    def _bodies(self, observation: torch.Tensor) -> torch.Tensor:
-        n = self.scene.num_objects
-        return torch.arange(1, n + 1).expand(*observation.shape[:-1], n)
 
 
 class ObjectCritic(nn.Module):

@@ -28,8 +28,8 @@ from rtg.sim.simulator import Simulator
 from rtg.sim.terms.body import damping, inertia
 
 __all__ = [
-    "PUSH_BACKENDS", "PushResult", "aimed_body", "compiled_applies", "push", "drive_pusher", "pusher_overlaps", "pusher_start",
-    "pusher_start_compiled", "tracking_control",
+    "PUSH_BACKENDS", "PushResult", "aimed_body", "compiled_applies", "push", "drive_pusher", "object_starts",
+    "pusher_overlaps", "pusher_start", "pusher_start_compiled", "tracking_control",
 ]
 
 _MAX_RAW = 10.0  # |raw control| at saturation: tanh(10) = 1 - 4e-9
@@ -224,6 +224,14 @@ def pusher_start_compiled(sim: Simulator, state: torch.Tensor, body: torch.Tenso
     return start.to(state.device, state.dtype).reshape(*lead, 2)
 
 
+def object_starts(sim: Simulator, state: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+    """``(..., N - 1, 2)``: where a push of each object of ``state`` ``(..., N, 6)`` along its own
+    ``direction`` ``(..., N - 1, 2)`` starts (:func:`pusher_start_compiled`, the α rule)."""
+    n, lead = sim.num_bodies - 1, state.shape[:-2]
+    return pusher_start_compiled(sim, state.unsqueeze(-3).expand(*lead, n, n + 1, 6),
+                                 torch.arange(1, n + 1).expand(*lead, n), direction)
+
+
 def aimed_body(sim: Simulator, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     """``(...)``: the body (1 = the first object) whose α-rule start along each continuous push's direction
     is nearest its start: the object that an object-relative push (the continuous RTG data's, the TD3
@@ -237,10 +245,8 @@ def aimed_body(sim: Simulator, state: torch.Tensor, action: torch.Tensor) -> tor
         >>> aimed_body(sim, s, torch.tensor([2.23, 0.0, 1.0, 0.0], dtype=torch.float64)).item()
         2
     """
-    n, lead = sim.num_bodies - 1, state.shape[:-2]
     toward = action[..., 2:] / action[..., 2:].norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    starts = pusher_start_compiled(sim, state.unsqueeze(-3).expand(*lead, n, n + 1, 6),
-                                   torch.arange(1, n + 1).expand(*lead, n), toward.unsqueeze(-2).expand(*lead, n, 2))
+    starts = object_starts(sim, state, toward.unsqueeze(-2).expand(*toward.shape[:-1], sim.num_bodies - 1, 2))
     return (starts.to(action.dtype) - action[..., None, :2]).norm(dim=-1).argmin(-1) + 1
 
 
