@@ -15,7 +15,7 @@ from torch.nn import functional as F
 
 from rtg.envs.dynamics import DIRECTIONS
 from rtg.sim import Simulator
-from rtg.sim.push import aimed_body, object_starts
+from rtg.sim.push import aimed_body, object_starts, pusher_start_compiled
 
 __all__ = ["BFloat16Hidden", "ObjectActor", "ObjectCritic", "ObjectQNetwork"]
 
@@ -159,24 +159,40 @@ class ObjectActor(nn.Module):
         self.workspace, self.stride, self.travel = float(workspace), float(stride), (float(travel[0]), float(travel[1]))
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        proposals, scores = self.propose(observation)
+        toward, displacement, scores = self._heads(observation)
         choice = scores.argmax(-1)
-        return proposals.gather(-2, choice[..., None, None].expand(*choice.shape, 1, 4)).squeeze(-2)
+
+        def chosen(x: torch.Tensor) -> torch.Tensor:
+            return x.gather(-2, choice[..., None, None].expand(*choice.shape, 1, x.shape[-1])).squeeze(-2)
+
+        # (only the chosen object's start is placed: the α rule is most of the forward's cost)
+        state = self._state(observation)
+        toward = chosen(toward)
+        start = self._start(chosen(state[..., 1:, :2]), pusher_start_compiled(self.sim, state, choice + 1, toward), toward)
+        return torch.cat([start, chosen(displacement)], -1)
 
     def propose(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(..., N, 4)`` pushes ``(x, y, Δx, Δy)``, one per object, differentiable in their directions and
         lengths, and ``(..., N)`` their scores."""
-        n = self.scene.num_objects
-        out = self.scene.output(self.scene.hidden(observation)).unflatten(-1, (n, 3))
+        toward, displacement, scores = self._heads(observation)
+        state = self._state(observation)
+        start = self._start(state[..., 1:, :2], object_starts(self.sim, state, toward), toward)
+        return torch.cat([start, displacement], -1), scores
+
+    def _heads(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each object's ``(..., N, 2)`` unit direction and displacement, and ``(..., N)`` score."""
+        out = self.scene.output(self.scene.hidden(observation)).unflatten(-1, (self.scene.num_objects, 3))
         toward = torch.stack([out[..., 0].cos(), out[..., 0].sin()], -1)
         low, high = self.travel
         displacement = (self.stride * (low + (high - low) * torch.sigmoid(out[..., 1]))).unsqueeze(-1) * toward
-        state = self._state(observation)
-        centre = state[..., 1:, :2].to(observation.dtype)
-        placed = object_starts(self.sim, state, toward).to(observation.dtype)
+        return toward, displacement, out[..., 2]
+
+    def _start(self, centre: torch.Tensor, placed: torch.Tensor, toward: torch.Tensor) -> torch.Tensor:
+        """The α-rule start ``placed`` of a push along ``toward`` of the object at ``centre``, with the
+        derivative that turns it about the centre with the direction (its distance behind held)."""
+        centre, placed = centre.to(toward.dtype), placed.to(toward.dtype)
         behind = ((placed - centre) * toward.detach()).sum(-1, keepdim=True)  # α (negative), held
-        start = (centre + behind * toward).clamp(-self.workspace, self.workspace)
-        return torch.cat([start, displacement], -1), out[..., 2]
+        return (centre + behind * toward).clamp(-self.workspace, self.workspace)
 
     def aimed_object(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``(...)``: the object (0-based) that each push ``(..., 4)`` aims at (:func:`rtg.sim.push.aimed_body`)."""
