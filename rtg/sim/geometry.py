@@ -21,6 +21,7 @@ __all__ = [
     "wrap_angle",
     "transform_points",
     "polygons_overlap",
+    "polygons_overlap_compiled",
     "overlaps_compiled",
     "edge_normals",
 ]
@@ -248,6 +249,65 @@ def _next_real_vertex(verts: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     count = mask.sum(-1, keepdim=True)
     nxt_idx = torch.where(idx + 1 < count, idx + 1, torch.zeros_like(idx))
     return torch.gather(verts, -2, nxt_idx[..., None].expand(verts.shape))
+
+
+def polygons_overlap_compiled(
+    verts_a: torch.Tensor,
+    mask_a: torch.Tensor,
+    verts_b: torch.Tensor,
+    mask_b: torch.Tensor,
+    tol: float = 0.0,
+) -> torch.Tensor:
+    """:func:`polygons_overlap` in numba, the same arguments and answer: one call instead of a dozen torch
+    operations, for the many small CPU batches of placements and pusher checks.
+
+    Example:
+        >>> import torch
+        >>> sq = torch.tensor([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], dtype=torch.float64)
+        >>> m = torch.ones(4, dtype=torch.bool)
+        >>> polygons_overlap_compiled(torch.stack([sq, sq]), m, torch.stack([sq + 0.5, sq + 1.5]), m).tolist()
+        [True, False]
+    """
+    lead = np.broadcast_shapes(verts_a.shape[:-2], verts_b.shape[:-2], mask_a.shape[:-1], mask_b.shape[:-1])
+
+    def rows(verts: torch.Tensor, mask: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        flat = verts.detach().expand(*lead, *verts.shape[-2:]).reshape(-1, *verts.shape[-2:])
+        count = mask.expand(*lead, mask.shape[-1]).sum(-1).reshape(-1)
+        return flat.to("cpu", torch.float64).numpy(), count.cpu().numpy()
+
+    hit = _overlap_rows(*rows(verts_a, mask_a), *rows(verts_b, mask_b), float(tol))
+    return torch.from_numpy(hit).reshape(lead).to(verts_a.device)
+
+
+@nb.njit(cache=True)
+def _overlap_rows(verts_a, count_a, verts_b, count_b, tol):  # pragma: no cover (compiled)
+    """Row r: whether polygons ``verts_a[r, :count_a[r]]`` and ``verts_b[r, :count_b[r]]`` overlap."""
+    hit = np.empty(verts_a.shape[0], np.bool_)
+    for r in range(verts_a.shape[0]):
+        a, na, b, nb_ = verts_a[r], count_a[r], verts_b[r], count_b[r]
+        hit[r] = not (_separates(a, na, a, na, b, nb_, tol) or _separates(b, nb_, a, na, b, nb_, tol))
+    return hit
+
+
+@nb.njit(cache=True)
+def _separates(edges, ne, a, na, b, nb_, tol):  # pragma: no cover (compiled)
+    """Whether a unit edge normal of polygon ``edges`` separates polygons a and b by at least ``tol``."""
+    tiny = np.finfo(np.float64).tiny
+    for e in range(ne):
+        e1 = e + 1 if e + 1 < ne else 0
+        nx, ny = edges[e1, 1] - edges[e, 1], edges[e, 0] - edges[e1, 0]
+        norm = max(math.sqrt(nx * nx + ny * ny), tiny)
+        nx, ny = nx / norm, ny / norm
+        a_min, a_max, b_min, b_max = np.inf, -np.inf, np.inf, -np.inf
+        for v in range(na):
+            d = a[v, 0] * nx + a[v, 1] * ny
+            a_min, a_max = min(a_min, d), max(a_max, d)
+        for v in range(nb_):
+            d = b[v, 0] * nx + b[v, 1] * ny
+            b_min, b_max = min(b_min, d), max(b_max, d)
+        if a_max + tol <= b_min or b_max + tol <= a_min:
+            return True
+    return False
 
 
 @nb.njit(cache=True)

@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import torch
 
-from rtg.sim.geometry import polygons_overlap, transform_points
+from rtg.sim.geometry import polygons_overlap_compiled, transform_points
 from rtg.sim.scene import Scene
 from rtg.sim.terms.kinematics import world_offset
 
@@ -49,7 +49,8 @@ def overlapping_pairs(sim, state: torch.Tensor, clearance: float = 0.0) -> torch
     if b.numel():
         vi = transform_points(scene.vertices[i[k]].to(centres), state[b, i[k], :3].to(centres))
         vj = transform_points(scene.vertices[j[k]].to(centres), state[b, j[k], :3].to(centres))
-        hit[b, k] = polygons_overlap(vi, scene.vertex_mask[i[k]], vj, scene.vertex_mask[j[k]], tol=clearance)
+        hit[b, k] = polygons_overlap_compiled(vi, scene.vertex_mask[i[k]], vj, scene.vertex_mask[j[k]],
+                                              tol=clearance)
     return hit
 
 
@@ -129,8 +130,8 @@ def _place_rows(sim, rows: torch.Tensor, generator, centres: CentreSampler, clea
             hit = torch.zeros(m, dtype=torch.bool)
             if k > 1:
                 others = world[pending, 1:k]
-                hit = polygons_overlap(verts[:, None].expand_as(others), mask[k], others, mask[1:k],
-                                       tol=clearance).any(-1)
+                hit = polygons_overlap_compiled(verts[:, None].expand_as(others), mask[k], others, mask[1:k],
+                                                tol=clearance).any(-1)
             take = pending[~hit]
             rows[take, k, :3] = cand[~hit]
             world[take, k] = verts[~hit]

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from rtg.sim.fast_push import drive_pusher_compiled
-from rtg.sim.geometry import edge_normals, polygons_overlap, transform_points
+from rtg.sim.geometry import edge_normals, polygons_overlap_compiled, transform_points
 from rtg.sim.simulator import Simulator
 from rtg.sim.terms.body import damping, inertia
 
@@ -400,5 +400,6 @@ def pusher_overlaps(sim: Simulator, s: torch.Tensor) -> torch.Tensor:
     """``(B,)`` bool: whether the pusher (body 0) of each state ``(B, N, 6)`` overlaps another body."""
     st = sim.tensors
     world = sim.world_vertices(s)  # (B, N, V, 2)
-    hit = polygons_overlap(world[:, :1].expand_as(world[:, 1:]), st.vertex_mask[0], world[:, 1:], st.vertex_mask[1:])
+    hit = polygons_overlap_compiled(world[:, :1].expand_as(world[:, 1:]), st.vertex_mask[0], world[:, 1:],
+                                    st.vertex_mask[1:])
     return hit.any(-1)

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from rtg.sim import Polygon, polygons_overlap, rectangle, regular_polygon
+from rtg.sim.geometry import polygons_overlap_compiled
 from rtg.sim.terms.body import inertia
 
 
@@ -130,7 +131,28 @@ def test_overlap_matches_brute_force_reference():
         pad = lambda v: torch.tensor(np.concatenate([v, np.repeat(v[-1:], 8 - len(v), 0)]))  # noqa: E731
         mask = lambda v: torch.arange(8) < len(v)  # noqa: E731
         got = bool(polygons_overlap(pad(a), mask(a), pad(b), mask(b)))
-        agree += got == ref
+        agree += got == ref == bool(polygons_overlap_compiled(pad(a), mask(a), pad(b), mask(b)))
         hits += ref
     assert agree == 400
     assert 50 < hits < 350  # the sample exercises both outcomes
+
+
+@pytest.mark.parametrize("tol", [0.0, 0.05])
+def test_compiled_overlap_gives_the_torch_answer_on_every_pair_and_clearance(tol):
+    """The numba twin against the torch test on batches of padded polygons, and broadcast as its callers do."""
+    rng = np.random.default_rng(3)
+    def padded(k: int) -> np.ndarray:
+        v = random_convex_polygon(rng, k, 0.7)
+        return np.concatenate([v, np.repeat(v[-1:], 8 - k, 0)])
+    counts = rng.integers(3, 8, (2, 600))
+    a = torch.tensor(np.stack([padded(k) for k in counts[0]]))
+    b = torch.tensor(np.stack([padded(k) for k in counts[1]]))
+    mask_a, mask_b = (torch.arange(8) < torch.tensor(counts[0])[:, None]), (torch.arange(8) < torch.tensor(counts[1])[:, None])
+    want = polygons_overlap(a, mask_a, b, mask_b, tol=tol)
+    assert torch.equal(polygons_overlap_compiled(a, mask_a, b, mask_b, tol=tol), want)
+    assert 100 < int(want.sum()) < 500
+    # broadcasting as the callers use it: one polygon against a (rows, others) block, one mask for all
+    block = b[:60].view(10, 6, 8, 2)
+    one = a[0].expand_as(block)
+    torch.testing.assert_close(polygons_overlap_compiled(one, mask_a[0], block, mask_b[:60].view(10, 6, 8), tol=tol),
+                               polygons_overlap(one, mask_a[0], block, mask_b[:60].view(10, 6, 8), tol=tol))
