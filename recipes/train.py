@@ -170,6 +170,7 @@ class Config:
     priority_beta: float = 0.4  # PER importance-weight exponent
     offline_fraction: float = 0.5
     reset_fraction: float = 0.5
+    offline_until: int = 0  # >0: the offline data (its share of each batch, its reset pool) for the first N interactions only
     domain_randomization: float | None = None  # rtg_dr; None: App. D's value for the task
     terminate_outside: bool = False  # end an episode when an object leaves the workspace (not in the paper)
     curriculum_threshold: float = 0.5  # rcg / backplay: success rate that advances a stage
@@ -231,7 +232,8 @@ def validate(cfg: Config) -> None:
             raise ValueError(f"{flag(name)} must be one of {allowed}, got {getattr(cfg, name)!r}")
     at_least = {"seed": 0, "interactions": 1, "num_envs": 1, "batch_size": 1, "buffer_size": 1, "train_frequency": 1,
                 "learning_starts": 0, "target_update_interval": 1, "floor_pushes": 0, "curriculum_window": 1,
-                "dataset_transitions": 1, "eval_interval": 1, "eval_episodes": 1, "eval_seed": 0, "stop_after": 0}
+                "dataset_transitions": 1, "eval_interval": 1, "eval_episodes": 1, "eval_seed": 0, "stop_after": 0,
+                "offline_until": 0}
     for name, low in at_least.items():
         if getattr(cfg, name) < low:
             raise ValueError(f"{flag(name)} must be an integer >= {low}, got {getattr(cfg, name)!r}")
@@ -272,6 +274,9 @@ def validate(cfg: Config) -> None:
     if cfg.chain_targets and not (cfg.algo == "td3" and cfg.value_transform == "log" and method.chains):
         raise ValueError(f"--chain-targets needs --algo td3, --value-transform log and --method "
                          f"{methods_where('chains')} (the RTG chains)")
+    if cfg.offline_until and not (method.interacts and (method.replay or method.reset_pool)):
+        raise ValueError(f"--offline-until ends the offline data of an online run; --method {cfg.method} "
+                         f"{'has none' if method.interacts else 'learns from it alone'}")
     if cfg.interactions < cfg.num_envs:
         raise ValueError(f"--interactions ({cfg.interactions}) must be >= --num-envs ({cfg.num_envs})")
     if cfg.interactions <= cfg.learning_starts:
@@ -458,6 +463,9 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
 
     with env_thread(cfg.overlap) as stepper:
         while budget < cfg.interactions:
+            if cfg.offline_until and budget >= cfg.offline_until and rb.offline_fraction:  # (on resuming, too)
+                rb.offline_fraction = 0.0
+                env.set_reset_pool(None)
             lap.start()
             stepping = None
             if method.interacts:

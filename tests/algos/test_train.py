@@ -305,3 +305,30 @@ def test_overlap_lags_the_replay_one_env_step_and_its_runs_repeat_and_resume_exa
     assert curve(_run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", overlap=True)) == overlapped
     with pytest.raises(ValueError, match="--overlap steps the envs"):
         recipe.validate(recipe.Config(method="bc", overlap=True))
+
+
+def test_offline_until_ends_the_offline_share_and_the_reset_pool_there_and_on_resuming(tmp_path, monkeypatch):
+    from rtg.data.mixed import OFFLINE, MixedReplayBuffer
+    from rtg.envs.push_env import PushEnv
+    from rtg.search import generate_dataset
+
+    recipe = _recipe()
+    generate_dataset(tmp_path / "data", "gathering", transitions=50, breadth=1, depth=1, pairs=1, progress=False)
+    offline_rows, pools = [], []  # per gradient step: offline rows of its batch; every reset pool the env is given
+    sample = MixedReplayBuffer.sample
+    monkeypatch.setattr(MixedReplayBuffer, "sample",
+                        lambda rb, *a: (batch := sample(rb, *a), offline_rows.append(int((batch["side"] == OFFLINE).sum())))[0])
+    set_pool = PushEnv.set_reset_pool
+    monkeypatch.setattr(PushEnv, "set_reset_pool", lambda env, states, *a: pools.append(states) or set_pool(env, states, *a))
+    run = _run(recipe, tmp_path / "cut", "rtg", 400, tmp_path / "data", offline_until=304)
+    # 2 gradient steps per env step of 8 from budget 200 on: those of the 14 env steps up to budget 304 have offline rows
+    assert offline_rows[:28] == [16] * 28 and offline_rows[28:] == [0] * (len(offline_rows) - 28) and len(offline_rows) > 28
+    assert len(pools) == 2 and pools[0].shape[0] > 0 and pools[1] is None  # the RTG states, then none
+    offline_rows.clear()
+    _run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", offline_until=304, stop_after=200)
+    resumed = _run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", offline_until=304)
+    curve = lambda run: [{k: v for k, v in json.loads(line).items() if not k.startswith("time_")}  # noqa: E731
+                         for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert curve(resumed) == curve(run)
+    with pytest.raises(ValueError, match="--offline-until ends the offline data"):
+        recipe.validate(recipe.Config(method="vanilla", offline_until=1000))
