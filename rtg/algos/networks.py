@@ -159,17 +159,12 @@ class ObjectActor(nn.Module):
         self.workspace, self.stride, self.travel = float(workspace), float(stride), (float(travel[0]), float(travel[1]))
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        toward, displacement, scores = self._heads(observation)
-        choice = scores.argmax(-1)
+        heads = self._heads(observation)
+        return self._push(observation, heads, heads[2].argmax(-1))
 
-        def chosen(x: torch.Tensor) -> torch.Tensor:
-            return x.gather(-2, choice[..., None, None].expand(*choice.shape, 1, x.shape[-1])).squeeze(-2)
-
-        # (only the chosen object's start is placed: the α rule is most of the forward's cost)
-        state = self._state(observation)
-        toward = chosen(toward)
-        start = self._start(chosen(state[..., 1:, :2]), pusher_start_compiled(self.sim, state, choice + 1, toward), toward)
-        return torch.cat([start, chosen(displacement)], -1)
+    def push_of(self, observation: torch.Tensor, objects: torch.Tensor) -> torch.Tensor:
+        """``(..., 4)``: the proposal of object ``objects (...)`` (0-based), as :meth:`propose` gives it."""
+        return self._push(observation, self._heads(observation), objects)
 
     def propose(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(..., N, 4)`` pushes ``(x, y, Δx, Δy)``, one per object, differentiable in their directions and
@@ -186,6 +181,20 @@ class ObjectActor(nn.Module):
         low, high = self.travel
         displacement = (self.stride * (low + (high - low) * torch.sigmoid(out[..., 1]))).unsqueeze(-1) * toward
         return toward, displacement, out[..., 2]
+
+    def _push(self, observation: torch.Tensor, heads: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+              objects: torch.Tensor) -> torch.Tensor:
+        """The proposal of object ``objects`` from its ``heads``, only its start placed (the α rule is most of the
+        cost of a proposal)."""
+        toward, displacement, _ = heads
+
+        def chosen(x: torch.Tensor) -> torch.Tensor:
+            return x.gather(-2, objects[..., None, None].expand(*objects.shape, 1, x.shape[-1])).squeeze(-2)
+
+        state = self._state(observation)
+        toward = chosen(toward)
+        placed = pusher_start_compiled(self.sim, state, objects + 1, toward)
+        return torch.cat([self._start(chosen(state[..., 1:, :2]), placed, toward), chosen(displacement)], -1)
 
     def _start(self, centre: torch.Tensor, placed: torch.Tensor, toward: torch.Tensor) -> torch.Tensor:
         """The α-rule start ``placed`` of a push along ``toward`` of the object at ``centre``, with the

@@ -187,8 +187,7 @@ class TD3Agent:
             action = self.actor(batch.select("observation").clone())["action"][offline]
         else:  # the proposal of the object the data's push was aimed at
             observation = batch["observation"][offline]
-            aimed = self.proposer.aimed_object(observation, data)
-            action = self.proposer.propose(observation)[0][torch.arange(len(aimed)), aimed]
+            action = self.proposer.push_of(observation, self.proposer.aimed_object(observation, data))
         clone = (((action - data) / self.action_scale) ** 2).sum(-1).mean()
         return self.bc_weight / actor_loss.detach().abs().clamp_min(1e-6) * actor_loss + clone
 

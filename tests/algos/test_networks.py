@@ -95,6 +95,8 @@ def test_object_actor_pushes_its_top_scoring_object_from_where_the_alpha_rule_st
     proposals, scores = actor.propose(obs)
     best = scores.argmax(-1)
     assert torch.equal(action, proposals[torch.arange(128), best])  # the top-scoring object's proposal
+    other = (best + 1 + torch.arange(128) % 5) % 6  # (every other object, by row)
+    assert torch.equal(actor.push_of(obs, other), proposals[torch.arange(128), other])  # any object's, alone
     assert torch.equal(actor.aimed_object(obs.repeat_interleave(6, 0), proposals.flatten(0, 1)).view(128, 6), torch.arange(6).expand(128, 6))
     centre = state[torch.arange(128), best + 1, :2]
     toward = push / length[:, None]
