@@ -6,10 +6,11 @@
     python recipes/reproduce.py --experiment figure6 figure8        # ArtManip studies: Box2D, Backplay
 
 An experiment (``EXPERIMENTS``) is a list of runs: task, algorithm, method, learner and seed (and for
-the studies the simulator, or the breadth and depth of the search that made its dataset), each
-trained by ``recipes/train.py`` at the task's budget (Table 2: 350k interactions, ArtManip 400k)
-into ``<--out>/<learner>/<task>/<method>-<algo>[-box2d][-b<B>-d<D>]/seed<k>/``; ``--tasks`` (by
-default every task, and ArtManip for the studies ``figure6``-``figure9``), ``--methods`` and
+the studies the simulator, the breadth and depth of the search that made its dataset, or another
+option), each trained by ``recipes/train.py`` at the task's budget (Table 2: 350k interactions,
+ArtManip 400k) into ``<--out>/<learner>/<task>/<method>-<algo>[-box2d][-b<B>-d<D>][-<option>-<value>]/seed<k>/``;
+``--tasks`` (by default every task, ArtManip for the studies ``figure6``-``figure9`` and Sorting for
+the ablation ``offline-until``), ``--methods`` and
 ``--learners`` pick some of its rows. A run whose folder holds the same options (``run.json``), trained on the dataset
 on disk now (where its checkpoint is there to tell), to its budget is finished and skipped; an
 unfinished one resumes from its checkpoint; a folder holding other options is reported and left
@@ -24,7 +25,7 @@ progress bar counts the interactions of all runs. A run that fails is reported w
 redraws, from every run on disk (not only the ones this call selected), the figures, a panel per
 task (``<--out>/figures/<metric>.png``), each task's ``<--out>/<task>/summary.csv`` (a row per run)
 and ``<--out>/summary.md``: per experiment, final success as mean ± std over seeds, a row per
-method and learner, a column per task; a study also gets its own figure (``<--out>/figures/figure<k>.png``)
+method and learner, a column per task; a study also gets its own figure (``<--out>/figures/<experiment>.png``)
 and the beam ablation a table of what each dataset cost to generate.
 """
 
@@ -77,18 +78,21 @@ class Run:
     seed: int
     simulator: str = "native"  # recipes/train.py --simulator
     search: tuple[int, int] | None = None  # (breadth, depth) of its own RTG dataset; None: the task's (DATASETS)
+    options: tuple[tuple[str, int], ...] = ()  # other recipes/train.py options (name, value), named in its folder
 
     @property
     def tag(self) -> str:
-        return f"b{self.search[0]}-d{self.search[1]}" if self.search else ""
+        search = [f"b{self.search[0]}-d{self.search[1]}"] if self.search else []
+        return "-".join(search + [f"{name.replace('_', '-')}-{value}" for name, value in self.options])
+
+    @property
+    def dataset(self) -> str:
+        search = f"-b{self.search[0]}-d{self.search[1]}" if self.search else ""
+        return f"data/{self.task}" + "-continuous" * (self.algo == "td3") + search
 
     @property
     def name(self) -> str:
         return run_name(self.method, self.algo, self.simulator, self.tag)
-
-    @property
-    def dataset(self) -> str:
-        return f"data/{self.task}" + "-continuous" * (self.algo == "td3") + f"-{self.tag}" * bool(self.tag)
 
     @property
     def generation(self) -> list[str]:
@@ -99,7 +103,7 @@ class Run:
     def config(self, out: Path, interactions: int | None = None) -> Config:
         return Config(task=self.task, algo=self.algo, method=self.method, seed=self.seed, preset=self.learner,
                       interactions=interactions or BUDGET[self.task], dataset=self.dataset,
-                      simulator=self.simulator, tag=self.tag, out=str(out / self.learner))
+                      simulator=self.simulator, tag=self.tag, out=str(out / self.learner), **dict(self.options))
 
     def folder(self, out: Path) -> Path:
         return out / self.learner / self.task / self.name / f"seed{self.seed}"
@@ -114,6 +118,7 @@ class Experiment(NamedTuple):
     about: str
     runs: Callable[[list[str], list[int]], list[Run]]  # the runs for the given tasks and seeds
     tasks: tuple[str, ...] = TASKS  # the tasks it runs on when --tasks is not given
+    study: bool = False  # drawn in a figure of its own (<out>/figures/<name>.png), not in the main panels
 
 
 BEAMS = [(b, d) for b in (1, 2, 4, 8) for d in (4, 8, 16)]  # Figure 9's (B, D); (8, 16) is the task's dataset
@@ -134,19 +139,26 @@ EXPERIMENTS = {
                           "(the RTG data from this simulator), beside RTG-DDQN in this simulator",
                           lambda tasks, seeds: _runs("best", [("ddqn", "rtg"), ("ddqn", "vanilla")], tasks, seeds,
                                                      simulator="box2d")
-                          + _runs("best", [("ddqn", "rtg")], tasks, seeds), STUDY_TASKS),
+                          + _runs("best", [("ddqn", "rtg")], tasks, seeds), STUDY_TASKS, study=True),
     "figure7": Experiment("Figure 7, continuous pushes: RTG-TD3 and TD3 (x, y, dx, dy; the RTG data from sampled "
                           "candidate pushes)",
                           lambda tasks, seeds: _runs("best", [("td3", "rtg"), ("td3", "vanilla")], tasks, seeds),
-                          STUDY_TASKS),
+                          STUDY_TASKS, study=True),
     "figure8": Experiment("Figure 8: Backplay (a curriculum along an RTG chain) against RTG-DDQN",
                           lambda tasks, seeds: _runs("best", [("ddqn", "backplay"), ("ddqn", "rtg")], tasks, seeds),
-                          STUDY_TASKS),
+                          STUDY_TASKS, study=True),
     "figure9": Experiment("Figure 9, beam ablation: RTG-DDQN on datasets of the same size searched with breadth B "
                           "and depth D (folders rtg-ddqn-b<B>-d<D>), beside what each cost to generate",
                           lambda tasks, seeds: [run for b, d in BEAMS for run in _runs(
                               "best", [("ddqn", "rtg")], tasks, seeds, search=None if (b, d) == (8, 16) else (b, d))],
-                          STUDY_TASKS),
+                          STUDY_TASKS, study=True),
+    "offline-until": Experiment("an ablation (not in the paper): RTG-DDQN with its offline data (batch share and "
+                                "reset pool) for the first 100k interactions only, beside RTG-DDQN and RCG: is the "
+                                "offline half what holds RTG below RCG mid-run on Sorting?",
+                                lambda tasks, seeds: _runs("best", [("ddqn", "rtg")], tasks, seeds,
+                                                           options=(("offline_until", 100_000),))
+                                + _runs("best", [("ddqn", "rtg"), ("ddqn", "rcg")], tasks, seeds),
+                                ("sorting",), study=True),
 }
 
 
@@ -281,7 +293,7 @@ def write_results(out: Path, interactions: int | None) -> None:
     ``<out>/summary.md`` (a table of final success per experiment) of every run on disk under ``out``,
     whichever of them this call trained."""
     panels: dict[str, dict] = {}
-    core = {label(r.name) for name, experiment in EXPERIMENTS.items() if not name.startswith("figure")
+    core = {label(r.name) for experiment in EXPERIMENTS.values() if not experiment.study
             for r in experiment.runs(list(TASKS), [0])}  # (the studies' own runs are in their own figures)
     for task in TASKS:
         panels[task], rows = {}, []
@@ -310,7 +322,7 @@ def write_results(out: Path, interactions: int | None) -> None:
         sections.append(f"## {name}: {experiment.about}\n\nFinal success, mean ± std over the seeds at the budget "
                         f"({', '.join(f'{t} {b:,}' for t, b in budgets.items())} interactions; seeds in "
                         f"brackets).\n\n" + table(out, runs, budgets))
-        if name.startswith("figure"):  # a study: its own figure, and per task its own summary
+        if experiment.study:  # its own figure, and per task its own summary
             write_study(out, name, runs)
             sections[-1] += f"\n![{name}](figures/{name}.png)\n"
         if any(r.search for r in runs):
@@ -364,7 +376,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--experiment", nargs="+", choices=tuple(EXPERIMENTS), default=["main"])
     parser.add_argument("--tasks", nargs="+", choices=TASKS,
-                        help="default: each experiment's (every task; ArtManip for the studies, figure6-9)")
+                        help="default: each experiment's (every task; ArtManip for figure6-9, Sorting for offline-until)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--methods", nargs="+", metavar="NAME",
                         help="only the runs of these methods, named as their folders (e.g. rtg-ddqn vanilla-ddqn bc)")

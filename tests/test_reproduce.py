@@ -83,6 +83,13 @@ def test_the_studies_declare_their_simulator_dataset_and_folders():
     assert run.folder(Path("results")) == Path("results/best/artmanip/rtg-ddqn-b2-d4/seed0")
     assert reproduce.EXPERIMENTS["figure8"].tasks == ("artmanip",) and reproduce.EXPERIMENTS["main"].tasks == (
         "gathering", "sorting", "artmanip")
+    ablation = {r.name: r for r in reproduce.EXPERIMENTS["offline-until"].runs(["sorting"], [1])}
+    assert set(ablation) == {"rtg-ddqn-offline-until-100000", "rtg-ddqn", "rcg-ddqn"}  # beside the runs of main, baselines
+    cut = ablation["rtg-ddqn-offline-until-100000"]
+    assert (cut.dataset, cut.config(Path("results")).offline_until, ablation["rtg-ddqn"].config(Path("r")).offline_until) == (
+        "data/sorting", 100_000, 0)
+    assert cut.folder(Path("results")) == Path("results/best/sorting/rtg-ddqn-offline-until-100000/seed1")
+    assert reproduce.EXPERIMENTS["offline-until"].study and not reproduce.EXPERIMENTS["baselines"].study
 
 
 def test_a_study_gets_its_figure_and_summary_once_a_run_of_its_own_is_on_disk(tmp_path, monkeypatch):
