@@ -320,13 +320,14 @@ def test_offline_until_ends_the_offline_share_and_the_reset_pool_there_and_on_re
                         lambda rb, *a: (batch := sample(rb, *a), offline_rows.append(int((batch["side"] == OFFLINE).sum())))[0])
     set_pool = PushEnv.set_reset_pool
     monkeypatch.setattr(PushEnv, "set_reset_pool", lambda env, states, *a: pools.append(states) or set_pool(env, states, *a))
-    run = _run(recipe, tmp_path / "cut", "rtg", 400, tmp_path / "data", offline_until=304)
-    # 2 gradient steps per env step of 8 from budget 200 on: those of the 14 env steps up to budget 304 have offline rows
-    assert offline_rows[:28] == [16] * 28 and offline_rows[28:] == [0] * (len(offline_rows) - 28) and len(offline_rows) > 28
+    run = _run(recipe, tmp_path / "cut", "rtg", 400, tmp_path / "data", offline_until=200)
+    # 2 gradient steps per env step of 8 from budget 200 on: only the first env step's have offline rows
+    assert offline_rows[:2] == [16, 16] and offline_rows[2:] == [0] * (len(offline_rows) - 2) and len(offline_rows) > 2
     assert len(pools) == 2 and pools[0].shape[0] > 0 and pools[1] is None  # the RTG states, then none
+    _run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", offline_until=200, stop_after=200)
     offline_rows.clear()
-    _run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", offline_until=304, stop_after=200)
-    resumed = _run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", offline_until=304)
+    resumed = _run(recipe, tmp_path / "split", "rtg", 400, tmp_path / "data", offline_until=200)  # past the cut
+    assert offline_rows and not any(offline_rows)
     curve = lambda run: [{k: v for k, v in json.loads(line).items() if not k.startswith("time_")}  # noqa: E731
                          for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert curve(resumed) == curve(run)
