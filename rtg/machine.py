@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["BF16_FLAGS", "PRECISION_CHOICES", "choose_precision", "cpu_flags", "cpu_model", "machine_info",
+__all__ = ["BF16_FLAGS", "PRECISION_CHOICES", "choose_precision", "cpu_flags", "cpu_id", "cpu_model", "machine_info",
            "native_bf16", "torch_threads"]
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # x86 CPU flags of native bfloat16 matrix arithmetic
@@ -54,16 +54,23 @@ def cpu_flags() -> set[str]:
     return set((info.get("flags") or info.get("Features") or "").split())
 
 
+def cpu_id() -> str:
+    """The CPU's x86 family and model numbers (``"family 25 model 1"``; empty where unknown): the model name of
+    a virtual machine can be as vague as ``AMD EPYC`` for CPUs of different generations."""
+    info = _cpuinfo()
+    return f"family {info['cpu family']} model {info['model']}" if "cpu family" in info and "model" in info else ""
+
+
 def machine_info() -> dict:
-    """The facts a timing depends on: CPU model, its SIMD and bf16 flags, cores, torch and threads.
+    """The facts a timing depends on: CPU model (and family), its SIMD and bf16 flags, cores, torch and threads.
 
     Example:
         >>> info = machine_info()
         >>> sorted(info)[:3]
-        ['cpu', 'cpu_flags', 'logical_cpus']
+        ['cpu', 'cpu_flags', 'cpu_id']
     """
     flags = cpu_flags()
-    return {"cpu": cpu_model(), "cpu_flags": [f for f in _REPORTED_FLAGS if f in flags],
+    return {"cpu": cpu_model(), "cpu_id": cpu_id(), "cpu_flags": [f for f in _REPORTED_FLAGS if f in flags],
             "logical_cpus": os.cpu_count(), "native_bf16": native_bf16(), "machine": platform.machine(),
             "python": platform.python_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
 

@@ -15,6 +15,13 @@ def test_machine_info_names_the_cpu_its_flags_and_threads():
     assert info["native_bf16"] == bool(machine.cpu_flags() & set(machine.BF16_FLAGS)) or info["machine"] != "x86_64"
 
 
+def test_the_cpu_id_tells_apart_generations_that_share_a_model_name(monkeypatch):
+    monkeypatch.setattr(machine, "_cpuinfo", lambda: {"model name": "AMD EPYC", "cpu family": "25", "model": "1"})
+    assert (machine.cpu_model(), machine.cpu_id()) == ("AMD EPYC", "family 25 model 1")
+    monkeypatch.setattr(machine, "_cpuinfo", lambda: {"Features": "fp asimd"})  # (an Arm CPU: no family)
+    assert machine.cpu_id() == ""
+
+
 @pytest.mark.parametrize("native, speedup, expected", [(False, 9.0, "float32"), (True, 1.4, "bfloat16"),
                                                        (True, 0.9, "float32")])
 def test_auto_picks_bfloat16_only_with_native_units_that_a_probe_finds_faster(monkeypatch, native, speedup, expected):
