@@ -32,6 +32,7 @@ import torch
 
 from rtg.machine import machine_info
 
+import per_cpu  # bench/per_cpu.py, beside this file
 from train_loop import recipe_module  # bench/train_loop.py, beside this file
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,12 +96,14 @@ def main() -> None:
     print(f"(ms per interaction over {args.interactions:,} interactions beyond each checkpoint, evaluation and "
           f"checkpoint per interaction of their interval; minutes per {args.budget:,}-interaction run at that rate)")
     out = Path(__file__).parent / "results" / "resumed_run.json"
-    kept = json.loads(out.read_text())["rows"] if out.exists() else []
+    machine = machine_info()
+    this = [e for e in per_cpu.entries(out) if per_cpu.same_cpu(e["machine"], machine)]
+    others = [e for e in per_cpu.entries(out) if not per_cpu.same_cpu(e["machine"], machine)]
     setting = lambda r: (r["run"], r["torch_threads"], r["numba_threads"], r.get("overlap", False))  # noqa: E731
     fresh = {setting(r) for r in rows}
-    kept = [r for r in kept if setting(r) not in fresh]
-    out.write_text(json.dumps({"command": "python bench/resumed_run.py " + " ".join(sys.argv[1:]),
-                               "machine": machine_info(), "budget": args.budget, "rows": kept + rows}, indent=1) + "\n")
+    earlier = [r for e in this for r in e["rows"] if setting(r) not in fresh]  # (this CPU's other settings)
+    per_cpu.save(out, {"command": "python bench/resumed_run.py " + " ".join(sys.argv[1:]), "machine": machine,
+                       "budget": args.budget, "rows": earlier + rows}, others)
     print(f"wrote {out}")
 
 

@@ -35,6 +35,8 @@ from rtg.algos import make_dqn
 from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.machine import choose_precision, machine_info
 
+import per_cpu  # bench/per_cpu.py, beside this file
+
 KEYS = ["observation", "action", ("next", "observation"), ("next", "reward"), ("next", "done"),
         ("next", "terminated")]
 PATHS = ("torchrl", "qstep")  # the loss module's forward, or QStep on the batch's tensors
@@ -111,8 +113,8 @@ def main() -> None:
                + " ".join(map(str, args.widths)) + " --precisions " + " ".join(args.precisions))
     run = {"command": command, "machine": machine,
            "auto_precision": auto, "auto_precision_reason": reason, "rows": rows}
-    kept = [m for m in _per_cpu(out) if m["machine"].get("cpu") != machine["cpu"]]
-    out.write_text(json.dumps({"per_cpu": kept + [run]}, indent=1) + "\n")
+    kept = [m for m in _per_cpu(out) if not per_cpu.same_cpu(m["machine"], machine)]
+    per_cpu.save(out, run, kept)
     print(f"wrote {out} (this CPU's entry; {len(kept)} other CPU{'s' * (len(kept) != 1)} kept)")
 
 
