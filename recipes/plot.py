@@ -72,6 +72,9 @@ def curve(seeds: dict[int, list[dict]], metric: str) -> tuple[np.ndarray, np.nda
             np.array([len(v) for v in values]))
 
 
+BOUNDS = {"success_rate": (0.0, 1.0), "return": (0.0, 1.0)}  # (a 0/1 reward at the goal: the return is the success)
+
+
 def draw(panels: dict[str, dict[str, dict[int, list[dict]]]], metric: str, path: Path) -> None:
     """One panel per title (a task), one curve per label: the mean over seeds with a ± std band, solid
     where every seed reached the budget and dashed beyond, where only some have (the legend says how far)."""
@@ -79,6 +82,7 @@ def draw(panels: dict[str, dict[str, dict[int, list[dict]]]], metric: str, path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False, sharey=True)  # one scale
     names = sorted({name for runs in panels.values() for name in runs})
@@ -92,9 +96,12 @@ def draw(panels: dict[str, dict[str, dict[int, list[dict]]]], metric: str, path:
             label = f"{name} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''}{extra})"
             (line,) = ax.plot(x[:last + 1], mean[:last + 1], marker=".", color=colour[name], label=label)
             ax.plot(x[last:], mean[last:], color=line.get_color(), linestyle="--")
-            ax.fill_between(x, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+            low, high = BOUNDS.get(metric, (0.0, np.inf))  # (a band past what the metric can be says nothing)
+            ax.fill_between(x, np.clip(mean - std, low, high), np.clip(mean + std, low, high), color=line.get_color(),
+                            alpha=0.2)
         ax.set_title(title)
         ax.set_xlabel("environment interactions")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v / 1000:g}k"))
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
     axes[0][0].set_ylabel(metric.replace("_", " "))
