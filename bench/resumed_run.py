@@ -97,8 +97,9 @@ def main() -> None:
           f"checkpoint per interaction of their interval; minutes per {args.budget:,}-interaction run at that rate)")
     out = Path(__file__).parent / "results" / "resumed_run.json"
     machine = machine_info()
-    this = [e for e in per_cpu.entries(out) if per_cpu.same_cpu(e["machine"], machine)]
-    others = [e for e in per_cpu.entries(out) if not per_cpu.same_cpu(e["machine"], machine)]
+    saved = per_cpu.entries(out)
+    this = [e for e in saved if per_cpu.same_cpu(e["machine"], machine)]
+    others = [e for e in saved if not per_cpu.same_cpu(e["machine"], machine)]
     setting = lambda r: (r["run"], r["torch_threads"], r["numba_threads"], r.get("overlap", False))  # noqa: E731
     fresh = {setting(r) for r in rows}
     earlier = [r for e in this for r in e["rows"] if setting(r) not in fresh]  # (this CPU's other settings)
