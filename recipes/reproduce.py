@@ -13,7 +13,7 @@ ArtManip 400k) into ``<--out>/<learner>/<task>/<method>-<algo>[-box2d][-b<B>-d<D
 the ablation ``offline-until``), ``--methods`` and
 ``--learners`` pick some of its rows. A run whose folder holds the same options (``run.json``), trained on the dataset
 on disk now (where its checkpoint is there to tell), to its budget is finished and skipped; an
-unfinished one resumes from its checkpoint; a folder holding other options is reported and left
+unfinished one resumes from its checkpoint (starts again where that is gone); a folder holding other options is reported and left
 alone. Before starting, it prints what the pending runs cost at the rates the runs on disk
 measured. The RTG datasets the pending runs need are generated first (``recipes/generate.py``, the
 task's command of ``DATASETS``, with ``--action-mode continuous`` for TD3 and the study's breadth and
@@ -164,7 +164,9 @@ EXPERIMENTS = {
 
 def status(run: Run, out: Path, interactions: int | None = None) -> tuple[str, int]:
     """``(state, budget reached)``: state is ``"todo"``, ``"unfinished"``, ``"finished"`` or
-    ``"conflict: ..."`` (the folder holds a run with other options, or one trained on another dataset)."""
+    ``"conflict: ..."`` (the folder holds a run with other options, or one trained on another dataset).
+    An unfinished run whose checkpoint is gone (a fresh clone keeps only the logs) is ``"todo"``: it
+    starts again from 0."""
     cfg, folder = run.config(out, interactions), run.folder(out)
     info = folder / "run.json"
     if not info.exists():
@@ -174,7 +176,7 @@ def status(run: Run, out: Path, interactions: int | None = None) -> tuple[str, i
         return f"conflict: {folder} holds other options ({'; '.join(differ)})", 0
     reached = reached_budget(folder)
     if reached < cfg.interactions:
-        return "unfinished", reached
+        return ("unfinished", reached) if (folder / "checkpoint.pt").exists() else ("todo", 0)
     if METHOD[cfg.method].reads_dataset and (folder / "checkpoint.pt").exists() and (
             Path(cfg.dataset) / "metadata.json").exists():  # (a committed run has no checkpoint to check)
         trained_on = torch.load(folder / "checkpoint.pt", mmap=True, weights_only=False)["dataset"]

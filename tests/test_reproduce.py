@@ -128,3 +128,15 @@ def test_a_study_gets_its_figure_and_summary_once_a_run_of_its_own_is_on_disk(tm
                                      reproduce.Run("best", "gathering", "ddqn", "rtg", 0, search=(2, 4))])
     assert "| data/gathering-b1-d1 | 1 | 1 | 48 |" in table and "| data/gathering-b2-d4 | | | not generated |" in table
     assert " min | 1 | 48 | " in table  # one node expanded, its 48 pushes reversed
+
+
+def test_an_unfinished_run_resumes_from_its_checkpoint_and_starts_again_without_one(tmp_path):
+    reproduce = _reproduce_module()
+    run = reproduce.Run("best", "sorting", "ddqn", "vanilla", 0)
+    folder = run.folder(tmp_path)
+    folder.mkdir(parents=True)
+    (folder / "run.json").write_text(json.dumps({"config": reproduce.dataclasses.asdict(run.config(tmp_path))}))
+    (folder / "metrics.jsonl").write_text(json.dumps({"budget": 75_008, "interactions": 75_008}) + "\n")
+    assert reproduce.status(run, tmp_path) == ("todo", 0)  # a fresh clone: the logs without their checkpoint
+    (folder / "checkpoint.pt").write_bytes(b"")
+    assert reproduce.status(run, tmp_path) == ("unfinished", 75_008)
