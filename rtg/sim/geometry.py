@@ -327,24 +327,7 @@ def overlaps_compiled(p, model):
             for v in range(nverts[k]):
                 w[v, 0] = c * verts[k, v, 0] - s * verts[k, v, 1] + p[k, 0]
                 w[v, 1] = s * verts[k, v, 0] + c * verts[k, v, 1] + p[k, 1]
-        separated = False
-        for w in (wi, wj):
-            m = w.shape[0]
-            for e in range(m):
-                e1 = e + 1 if e + 1 < m else 0
-                nx, ny = w[e1, 1] - w[e, 1], w[e, 0] - w[e1, 0]  # an outward normal (unnormalised)
-                amin, amax, bmin, bmax = np.inf, -np.inf, np.inf, -np.inf
-                for v in range(wi.shape[0]):
-                    d = wi[v, 0] * nx + wi[v, 1] * ny
-                    amin, amax = min(amin, d), max(amax, d)
-                for v in range(wj.shape[0]):
-                    d = wj[v, 0] * nx + wj[v, 1] * ny
-                    bmin, bmax = min(bmin, d), max(bmax, d)
-                if amax <= bmin or bmax <= amin:
-                    separated = True
-                    break
-            if separated:
-                break
-        if not separated:
+        if not (_separates(wi, nverts[i], wi, nverts[i], wj, nverts[j], 0.0)
+                or _separates(wj, nverts[j], wi, nverts[i], wj, nverts[j], 0.0)):
             return True
     return False
