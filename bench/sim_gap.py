@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 import rtg
-from rtg.envs.dynamics import Box2DDynamics, decode_discrete
+from rtg.envs.dynamics import decode_discrete
 from rtg.reverse import replay_gap
 from rtg.search import GAP_TOLERANCE, load_dataset
 
@@ -38,13 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def simulators(task: str, viscous: bool) -> dict:
     """The envs the rows are replayed in, by name: this simulator, the Box2D twin (and its viscous variant)."""
-    envs = {"native": rtg.make_env(task), "box2d": rtg.make_env(task, backend="box2d")}
-    if viscous:
-        env = envs["box2d-viscous"] = rtg.make_env(task, backend="box2d")
-        params = env.sim.params
-        env.dynamics = Box2DDynamics(env.sim, env.dynamics.stride, env.dynamics.substeps, table_friction=0.0,
-                                     damping=params.damping / params.dt)
-    return envs
+    return {backend: rtg.make_env(task, backend=backend)
+            for backend in ("native", "box2d") + ("box2d-viscous",) * viscous}
 
 
 def replay(env, state: torch.Tensor, action: torch.Tensor, batch: int) -> torch.Tensor:

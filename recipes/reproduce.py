@@ -140,6 +140,12 @@ EXPERIMENTS = {
                           lambda tasks, seeds: _runs("best", [("ddqn", "rtg"), ("ddqn", "vanilla")], tasks, seeds,
                                                      simulator="box2d")
                           + _runs("best", [("ddqn", "rtg")], tasks, seeds), STUDY_TASKS, study=True),
+    "figure6-viscous": Experiment("an ablation (not in the paper): Figure 6 in a Box2D twin whose table friction is this "
+                                  "simulator's viscous damping, beside the Coulomb twin: is the friction model what "
+                                  "the RTG data loses in Box2D?",
+                                  lambda tasks, seeds: [run for sim in ("box2d-viscous", "box2d") for run in _runs(
+                                      "best", [("ddqn", "rtg"), ("ddqn", "vanilla")], tasks, seeds, simulator=sim)],
+                                  STUDY_TASKS, study=True),
     "figure7": Experiment("Figure 7, continuous pushes: RTG-TD3 and TD3 (x, y, dx, dy; the RTG data from sampled "
                           "candidate pushes)",
                           lambda tasks, seeds: _runs("best", [("td3", "rtg"), ("td3", "vanilla")], tasks, seeds),
@@ -314,11 +320,12 @@ def write_results(out: Path, interactions: int | None) -> None:
         for metric in METRICS:
             draw(panels, metric, out / "figures" / f"{metric}.png")
     seeds = sorted({int(p.name[4:]) for p in out.glob("*/*/*/seed*") if p.name[4:].isdigit()})
-    main_runs = set(EXPERIMENTS["main"].runs(list(TASKS), seeds))
-    sections = []
+    sections, earlier = [], set()  # earlier: the runs of the experiments declared before this one
     for name, experiment in EXPERIMENTS.items():
         runs = [r for r in experiment.runs(list(experiment.tasks), seeds) if last_row(r.folder(out))]
-        if not runs or (name != "main" and set(runs) <= main_runs):  # (a study shown once a run of its own is there)
+        shown = not set(runs) <= earlier  # (an experiment is shown once a run of its own is there)
+        earlier |= set(experiment.runs(list(TASKS), seeds))
+        if not shown:
             continue
         budgets = {t: interactions or BUDGET[t] for t in sorted({r.task for r in runs}, key=TASKS.index)}
         sections.append(f"## {name}: {experiment.about}\n\nFinal success, mean ± std over the seeds at the budget "

@@ -17,10 +17,12 @@ random actions) in place of the RTG data, an ablation that asks what data reachi
 ``random``; its RTG dataset (default ``data/<task>-continuous``) expands each node into sampled
 pushes (paper §5.3; ``recipes/generate.py --action-mode continuous``).
 ``--simulator box2d`` interacts with, and evaluates in, the pybox2d twin of the task while the RTG data
-(offline side, reset pool) stays this simulator's: the paper's sim-to-sim experiment (§5.3, Fig. 6).
+(offline side, reset pool) stays this simulator's: the paper's sim-to-sim experiment (§5.3, Fig. 6);
+``--simulator box2d-viscous``, the twin with this simulator's viscous table friction, asks how much of
+the gap is that model.
 Evaluation every ``--eval-interval`` interactions runs the greedy policy from a fixed seeded set
 of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<algo>/seed<k>/``
-(``<method>`` alone for ``bc`` and ``cql``; ``-box2d`` appended for ``--simulator box2d``, and
+(``<method>`` alone for ``bc`` and ``cql``; ``-<simulator>`` appended for a Box2D twin, and
 ``-<tag>`` for ``--tag``, which keeps variants such as datasets of other search settings apart):
 ``run.json`` (the options, written first: a folder of another run is refused before anything in
 it is touched), ``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one row per evaluation),
@@ -148,7 +150,8 @@ class Config:
     seed: int = 0
     interactions: int = 350_000  # Table 2 (400k for ArtManip)
     num_envs: int = 32  # (not in the paper) envs stepped at once; 4x fewer calls than 8 for the same interactions
-    simulator: str = "native"  # the env's physics: "native" (rtg.sim) | "box2d" (the twin; the RTG data stays native)
+    simulator: str = "native"  # the env's physics: "native" (rtg.sim) | "box2d" (the twin; the RTG data stays
+    # native) | "box2d-viscous" (the twin with this simulator's viscous table friction)
     gamma: float | None = None  # None: Table 2's value for the task
     lr: float | None = None  # None: the preset's (Table 2's 5e-5; 3e-4 for the best TD3)
     batch_size: int = 512

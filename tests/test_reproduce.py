@@ -71,6 +71,10 @@ def test_the_studies_declare_their_simulator_dataset_and_folders():
     box2d = reproduce.EXPERIMENTS["figure6"].runs(["artmanip"], [0])
     assert sorted(r.name for r in box2d) == ["rtg-ddqn", "rtg-ddqn-box2d", "vanilla-ddqn-box2d"]
     assert {r.config(Path("results")).simulator for r in box2d if r.name.endswith("box2d")} == {"box2d"}
+    viscous = reproduce.EXPERIMENTS["figure6-viscous"].runs(["artmanip"], [0])
+    assert sorted(r.name for r in viscous) == ["rtg-ddqn-box2d", "rtg-ddqn-box2d-viscous", "vanilla-ddqn-box2d",
+                                               "vanilla-ddqn-box2d-viscous"]
+    assert {r.dataset for r in viscous if r.method == "rtg"} == {"data/artmanip"}  # this simulator's RTG data
     td3 = reproduce.EXPERIMENTS["figure7"].runs(["artmanip"], [0])
     assert {r.dataset for r in td3} == {"data/artmanip-continuous"} and all(
         r.generation[-2:] == ["--action-mode", "continuous"] for r in td3)
@@ -112,6 +116,10 @@ def test_a_study_gets_its_figure_and_summary_once_a_run_of_its_own_is_on_disk(tm
     summary = (out / "summary.md").read_text()
     assert "| rtg-ddqn-box2d (best) | 70.0 ± 10.0 % (2) |" in summary and "figures/figure6.png" in summary
     assert "figure7" not in summary and (out / "figures" / "figure6.png").exists()
+    assert "figure6-viscous" not in summary  # its Coulomb-twin runs are Figure 6's
+    fake_run("rtg-ddqn-box2d-viscous", 0, [0.4, 0.7])
+    reproduce.write_results(out, None)
+    assert "| rtg-ddqn-box2d-viscous (best) | 70.0 ± 0.0 % (1) |" in (out / "summary.md").read_text()
     drawn = {}
     monkeypatch.setattr(reproduce, "draw", lambda panels, metric, path: drawn.setdefault(path.name, panels))
     reproduce.write_results(out, None)

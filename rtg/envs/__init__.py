@@ -3,7 +3,7 @@
 ``rtg.make_env(task, num_envs, seed, device, action_mode, **overrides)`` is the entry point.
 """
 
-from rtg.envs.dynamics import Box2DDynamics, NativeDynamics, decode_discrete
+from rtg.envs.dynamics import DYNAMICS_BACKENDS, Box2DDynamics, NativeDynamics, decode_discrete, make_dynamics
 from rtg.envs.factory import TASKS, make_env, task_options
 from rtg.envs.gym import GYM_IDS, PushGymEnv, register_envs
 from rtg.envs.push_env import ACTION_MODES, PushEnv
@@ -14,6 +14,7 @@ register_envs()
 
 __all__ = [
     "ACTION_MODES",
+    "DYNAMICS_BACKENDS",
     "GYM_IDS",
     "TASKS",
     "ArtManip",
@@ -26,6 +27,7 @@ __all__ = [
     "Sorting",
     "Task",
     "decode_discrete",
+    "make_dynamics",
     "make_env",
     "register_envs",
     "render_state",

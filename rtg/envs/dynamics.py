@@ -19,9 +19,9 @@ from rtg.sim import Simulator, drive_pusher, pusher_start
 from rtg.sim.box2d import Box2DWorld
 from rtg.sim.push import pusher_overlaps
 
-__all__ = ["DYNAMICS_BACKENDS", "Box2DDynamics", "NativeDynamics", "PushOutcome", "decode_discrete"]
+__all__ = ["DYNAMICS_BACKENDS", "Box2DDynamics", "NativeDynamics", "PushOutcome", "decode_discrete", "make_dynamics"]
 
-DYNAMICS_BACKENDS = ("native", "box2d")
+DYNAMICS_BACKENDS = ("native", "box2d", "box2d-viscous")
 DIRECTIONS = 8
 
 
@@ -92,3 +92,26 @@ class Box2DDynamics(NativeDynamics):
             out[b] = world.state()
         out[:, :, 3:] = 0.0
         return PushOutcome(out, valid)
+
+
+def make_dynamics(backend: str, sim: Simulator, stride: float, substeps: int) -> NativeDynamics:
+    """The pushes of ``backend`` (one of :data:`DYNAMICS_BACKENDS`) for the scene of ``sim``.
+
+    ``"box2d-viscous"`` is the Box2D twin with this simulator's table friction: no Coulomb friction
+    joints, Box2D's linear and angular damping at ``damping / dt`` (the viscous term of
+    :mod:`rtg.sim.terms.body`), to tell how much of the gap between the two simulators is that model.
+
+    Example:
+        >>> import rtg
+        >>> sim = rtg.make_env("artmanip").sim
+        >>> dyn = make_dynamics("box2d-viscous", sim, 2.0, 10)
+        >>> dyn.table_friction, dyn.damping == sim.params.damping / sim.params.dt
+        (0.0, True)
+    """
+    if backend not in DYNAMICS_BACKENDS:
+        raise ValueError(f"backend must be one of {DYNAMICS_BACKENDS}, got {backend!r}")
+    if backend == "native":
+        return NativeDynamics(sim, stride, substeps)
+    if backend == "box2d":
+        return Box2DDynamics(sim, stride, substeps)
+    return Box2DDynamics(sim, stride, substeps, table_friction=0.0, damping=sim.params.damping / sim.params.dt)

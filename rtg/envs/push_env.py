@@ -19,7 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from rtg.envs.dynamics import DIRECTIONS, DYNAMICS_BACKENDS, Box2DDynamics, NativeDynamics, decode_discrete
+from rtg.envs.dynamics import DIRECTIONS, DYNAMICS_BACKENDS, decode_discrete, make_dynamics
 from rtg.envs.render import render_state
 from rtg.envs.tasks import Task
 from rtg.sim import Simulator
@@ -49,7 +49,8 @@ class PushEnv(EnvBase):
         horizon: steps before truncation (paper: 60).
         push_stride: pusher travel of a discrete push (paper: 2.0).
         substeps: simulator time steps per push.
-        backend: ``"native"`` (rtg.sim) or ``"box2d"`` (the pybox2d twin, same semantics).
+        backend: ``"native"`` (rtg.sim), ``"box2d"`` (the pybox2d twin, same semantics) or
+            ``"box2d-viscous"`` (the twin with this simulator's viscous table friction).
         workspace: half width of the square the continuous pusher start is bounded to.
         terminate_outside: end an episode (terminated, reward 0) when a push leaves some object's
             centre outside the ``workspace`` square, as an object falling off the table would (off
@@ -100,8 +101,7 @@ class PushEnv(EnvBase):
         self.horizon, self.push_stride, self.workspace = int(horizon), float(push_stride), float(workspace)
         self.terminate_outside = bool(terminate_outside)
         self.sim = Simulator(task.scene, **(physics or {}))
-        dynamics = Box2DDynamics if backend == "box2d" else NativeDynamics
-        self.dynamics = dynamics(self.sim, push_stride, substeps)
+        self.dynamics = make_dynamics(backend, self.sim, push_stride, substeps)
         self._current = task.sample_initial_states(self.num_envs, torch.Generator().manual_seed(0))
         self._pool: torch.Tensor | None = None
         self._pool_fraction = 0.0

@@ -65,7 +65,7 @@ def test_box2d_twin_matches_native_on_a_centred_push():
     pytest.importorskip("Box2D")
     tol = 0.1  # Box2D has no barrier gap and integrates with velocities: about 5% of the stride
     results = {}
-    for backend in ("native", "box2d"):
+    for backend in ("native", "box2d", "box2d-viscous"):
         env = rtg.make_env("gathering", num_envs=4, seed=0, backend=backend)
         s = env.task.sample_initial_states(4, torch.Generator().manual_seed(0))
         s[:, 2:, :2] += 40.0  # only object 1 (the square) nearby
@@ -73,6 +73,9 @@ def test_box2d_twin_matches_native_on_a_centred_push():
         td = env.reset(TensorDict({"state": s}, [4]), set_state=True)
         td["action"] = torch.tensor([0, 2, 4, 6])  # object 1 through each face centre
         results[backend] = env.step(td)["next"]
-    a, b = results["native"]["object_displacement"][:, 0], results["box2d"]["object_displacement"][:, 0]
-    assert (a > 1.8).all() and (b - a).abs().max() < tol, (a, b)
-    assert results["box2d"]["observation"].shape == results["native"]["observation"].shape
+    a = results["native"]["object_displacement"][:, 0]
+    for twin in ("box2d", "box2d-viscous"):  # (Coulomb or viscous table friction: a lone square slides alike)
+        b = results[twin]["object_displacement"][:, 0]
+        assert (a > 1.8).all() and (b - a).abs().max() < tol, (twin, a, b)
+        assert results[twin]["observation"].shape == results["native"]["observation"].shape
+    assert not torch.equal(results["box2d"]["state"], results["box2d-viscous"]["state"])
