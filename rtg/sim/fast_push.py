@@ -90,62 +90,138 @@ def _energy_into(p, p0, force, model, fric, nfric, grad, hess, order, scratch):
 
 
 @nb.njit(**_JIT)
-def _cholesky(a):
-    """The lower Cholesky factor of ``a`` and whether ``a`` was positive definite."""
+def _cholesky(a, low, first):
+    """The lower Cholesky factor of ``a`` into ``low``; whether ``a`` was positive definite.
+
+    Row r of the factor is zero left of row r's first non-zero of ``a`` (``first[r]``, its envelope),
+    so only the products inside both rows' envelopes are summed, in the dense order: the same
+    factor, at a third of the dense cost for the block-sparse Hessians of a few touching bodies.
+    Entries of ``low`` left of the envelope are not written (:func:`_cholesky_solve` reads none)."""
     n = a.shape[0]
-    low = np.zeros((n, n))
     for r in range(n):
-        for c in range(r + 1):
+        f = 0
+        while f < r and a[r, f] == 0.0:
+            f += 1
+        first[r] = f
+        for c in range(f, r + 1):
             acc = a[r, c]
-            for k in range(c):
+            for k in range(max(f, first[c]), c):
                 acc -= low[r, k] * low[c, k]
             if r == c:
                 if not acc > 0:
-                    return low, False
+                    return False
                 low[r, r] = math.sqrt(acc)
             else:
                 low[r, c] = acc / low[c, c]
-    return low, True
+    return True
 
 
 @nb.njit(**_JIT)
-def _cholesky_solve(low, b):
-    """``x`` with ``L Lᵀ x = b``."""
+def _cholesky_solve(low, first, b, y, x):
+    """``x`` with ``L Lᵀ x = b`` for the factor and envelope of :func:`_cholesky` (``y``: work array);
+    whether ``x`` is finite."""
     n = b.shape[0]
-    y = np.empty(n)
     for r in range(n):
         acc = b[r]
-        for k in range(r):
+        for k in range(first[r], r):
             acc -= low[r, k] * y[k]
         y[r] = acc / low[r, r]
-    x = np.empty(n)
+    finite = True
     for r in range(n - 1, -1, -1):
         acc = y[r]
         for k in range(r + 1, n):
-            acc -= low[k, r] * x[k]
+            if first[k] <= r:
+                acc -= low[k, r] * x[k]
         x[r] = acc / low[r, r]
-    return x
+        finite = finite and math.isfinite(x[r])
+    return finite
 
 
 @nb.njit(**_JIT)
-def _direction(hess, grad):
-    """The torch path's Newton direction: regularised Cholesky, abs-eigenvalue fallback."""
+def _solver_scratch(n):
+    """Work arrays of :func:`_direction` and :func:`_cholesky` for an n × n system: ``(a, low, first, y, x)``."""
+    return np.empty((n, n)), np.empty((n, n)), np.empty(n, dtype=np.int64), np.empty(n), np.empty(n)
+
+
+@nb.njit(**_JIT)
+def _direction(hess, grad, scratch):
+    """The torch path's Newton direction: regularised Cholesky, abs-eigenvalue fallback
+    (:func:`_projected_direction`). ``scratch``: :func:`_solver_scratch`; the direction is returned
+    in its ``x`` unless the fallback ran."""
     n = grad.shape[0]
     scale = 0.0
     for k in range(n):
         scale += abs(hess[k, k])
     scale /= n
-    a = hess.copy()
-    for k in range(n):
+    if _regularised_solve(hess, -grad, scale, scratch):
+        return scratch[4]
+    return _projected_direction(hess, grad, scale)
+
+
+@nb.njit(**_JIT)
+def _regularised_solve(hess, rhs, scale, scratch):
+    """``x`` (``scratch[4]``) with ``(H + 1e-14 · scale · I) x = rhs`` by Cholesky; whether that was
+    positive definite and ``x`` finite."""
+    a, low, first, y, x = scratch
+    a[:, :] = hess
+    for k in range(a.shape[0]):
         a[k, k] += 1e-14 * scale
-    low, ok = _cholesky(a)
-    if ok:
-        x = _cholesky_solve(low, -grad)
-        if np.all(np.isfinite(x)):
-            return x
-    evals, evecs = np.linalg.eigh(hess)
-    evals = np.maximum(np.abs(evals), 1e-8 * scale)
-    return evecs @ ((evecs.T @ -grad) / evals)
+    return _cholesky(a, low, first) and _cholesky_solve(low, first, rhs, y, x)
+
+
+@nb.njit(**_JIT)
+def _touching_bodies(hess, label):
+    """Groups of bodies coupled through non-zero 3 × 3 blocks of ``hess`` (touching or hinged, directly
+    or through others): ``label[b]`` is body b's group; returns the number of groups."""
+    bodies = label.shape[0]
+    label[:] = -1
+    stack = np.empty(bodies, dtype=np.int64)
+    groups = 0
+    for seed in range(bodies):
+        if label[seed] >= 0:
+            continue
+        label[seed], stack[0], top = groups, seed, 1
+        while top > 0:
+            top -= 1
+            b = stack[top]
+            for c in range(bodies):
+                if label[c] < 0 and np.any(hess[3 * b:3 * b + 3, 3 * c:3 * c + 3] != 0.0):
+                    label[c], stack[top] = groups, c
+                    top += 1
+        groups += 1
+    return groups
+
+
+@nb.njit(**_JIT)
+def _projected_direction(hess, grad, scale):
+    """``-|H|⁻¹ g`` with ``|H|`` the Hessian's eigenvalues replaced by their absolute values, floored at
+    ``1e-8 · scale`` (the torch path's fallback, ``rtg.sim.newton._newton_direction``), one group of
+    :func:`_touching_bodies` at a time: ``H`` is block-diagonal over them, so this is the whole
+    matrix's projection, and only the groups whose Cholesky fails pay for an eigendecomposition, of
+    their own few bodies rather than the whole scene. A positive-definite group is solved by
+    Cholesky: the same direction unless one of its eigenvalues lies below the floor."""
+    n = grad.shape[0]
+    label = np.empty(n // 3, dtype=np.int64)
+    groups = _touching_bodies(hess, label)
+    if groups == 1:  # (a hinged chain under the pusher: one group)
+        evals, evecs = np.linalg.eigh(hess)
+        return evecs @ ((evecs.T @ -grad) / np.maximum(np.abs(evals), 1e-8 * scale))
+    x = np.empty(n)
+    for group in range(groups):
+        dofs = np.array([3 * b + c for b in range(n // 3) if label[b] == group for c in range(3)])
+        m = dofs.shape[0]
+        sub, rhs = np.empty((m, m)), np.empty(m)
+        for r in range(m):
+            rhs[r] = -grad[dofs[r]]
+            for c in range(m):
+                sub[r, c] = hess[dofs[r], dofs[c]]
+        solver = _solver_scratch(m)
+        if _regularised_solve(sub, rhs, scale, solver):
+            x[dofs] = solver[4]
+        else:
+            evals, evecs = np.linalg.eigh(sub)
+            x[dofs] = evecs @ ((evecs.T @ rhs) / np.maximum(np.abs(evals), 1e-8 * scale))
+    return x
 
 
 @nb.njit(**_JIT)
@@ -175,12 +251,12 @@ def _hinge_along(jr, model, dx, along):
 
 
 @nb.njit(**_JIT)
-def _hinge_correction(cand, target, model, reach, r, jr, gram):
+def _hinge_correction(cand, target, model, reach, r, jr, gram, solver):
     """The trial poses ``cand`` with the hinges' second-order correction (the torch path's
     :meth:`rtg.sim.problem.StepProblem.trial_point`): the smallest move, in the metric of the
     bodies' masses and moments, that brings the anchor offsets from ``r(cand)`` to their
     linearisation ``target`` along the Newton step; skipped where some vertex would move more than
-    ``reach``. ``r``, ``jr`` and ``gram`` are work arrays."""
+    ``reach``. ``r``, ``jr``, ``gram`` and ``solver`` (:func:`_solver_scratch`) are work arrays."""
     joints, mass, moment, radius = model.joints, model.mass, model.moment, model.radius
     n, H = cand.shape[0], joints.shape[0]
     _hinge_stencils(cand, model, r, jr)
@@ -197,10 +273,10 @@ def _hinge_correction(cand, target, model, reach, r, jr, gram):
                         for u in range(2):
                             for v in range(2):
                                 gram[2 * h + u, 2 * g + v] += jr[h, u, 3 * sh + c] * w * jr[g, v, 3 * sg + c]
-    low, ok = _cholesky(gram)
-    if not ok:
+    _, low, first, work, y = solver
+    if not _cholesky(gram, low, first):
         return cand
-    y = _cholesky_solve(low, r - target)
+    _cholesky_solve(low, first, r - target, work, y)
     delta = np.zeros((n, 3))
     for h in range(H):
         for side in range(2):
@@ -223,10 +299,12 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
     grad = np.zeros(3 * n)
     scratch = _energy_scratch(model)
     hess = np.zeros((3 * n, 3 * n))
+    solver = _solver_scratch(3 * n)
     hinges = model.joints.shape[0] > 0 and options[5] > 0
     r0, r = np.empty(2 * model.joints.shape[0]), np.empty(2 * model.joints.shape[0])
     jr0, jr = np.empty((model.joints.shape[0], 2, 6)), np.empty((model.joints.shape[0], 2, 6))
     along, gram = np.zeros(r0.shape[0]), np.empty((r0.shape[0], r0.shape[0]))
+    hinge_solver = _solver_scratch(r0.shape[0])
     # predictor 2 p0 - pm, halved until feasible
     p = p0.copy()
     t = 1.0
@@ -242,7 +320,7 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
     converged = False
     eps = np.finfo(np.float64).eps
     for it in range(max_it + 1):
-        dx = _direction(hess, grad).reshape(n, 3)
+        dx = _direction(hess, grad, solver).reshape(n, 3)
         disp = 0.0
         rot = 0.0
         for k in range(n):
@@ -267,7 +345,7 @@ def _solve_step(p0, pm, force, model, fric, nfric, options, out):
         for _ in range(max_ls + 1):
             cand = p + alpha * dx
             if hinges:
-                cand = _hinge_correction(cand, r0 + alpha * along, model, alpha * disp, r, jr, gram)
+                cand = _hinge_correction(cand, r0 + alpha * along, model, alpha * disp, r, jr, gram, hinge_solver)
             trial = _energy_into(cand, p0, force, model, fric, nfric, grad, hess, 0, scratch)
             decrease = trial <= value + 1e-4 * alpha * slope + noise
             if np.isfinite(trial) and decrease and not overlaps_compiled(cand, model):

@@ -117,15 +117,25 @@ def test_friction_and_contact_stencils_match_with_exact_hessians():
     _assert_stencils_close(compiled, value, grad, hess)
 
 def test_newton_direction_matches_on_positive_definite_and_indefinite_hessians():
+    """Dense, indefinite and block-sparse Hessians (a few touching bodies: the envelope Cholesky's case,
+    and the fallback's per group)."""
     gen = torch.Generator().manual_seed(1)
     n = 21  # 7 bodies
     a = torch.randn(6, n, n, generator=gen, dtype=f64)
     spd = a @ a.transpose(-1, -2) + 1e-3 * torch.eye(n, dtype=f64)
     indefinite = (a + a.transpose(-1, -2)) / 2
-    grad = torch.randn(12, n, generator=gen, dtype=f64)
-    hess = torch.cat([spd, indefinite])
+    touching = torch.rand(6, 7, 7, generator=gen) < 0.2  # body pairs in contact
+    blocks = (touching | touching.transpose(-1, -2) | torch.eye(7, dtype=torch.bool)).repeat_interleave(3, -1)
+    mask = blocks.repeat_interleave(3, -2)
+    sparse = spd * mask + n * spd.abs().amax((-1, -2), keepdim=True) * torch.eye(n, dtype=f64)
+    sparse_indefinite = indefinite * mask  # the fallback, one group of touching bodies at a time
+    groups = [fp._touching_bodies(h.numpy(), np.empty(7, dtype=np.int64)) for h in sparse_indefinite]
+    assert (sparse[..., 3:, :3] != 0).any() and min(groups) == 1 and 1 < max(groups) < 7  # (one group: whole eigh)
+    grad = torch.randn(24, n, generator=gen, dtype=f64)
+    hess = torch.cat([spd, indefinite, sparse, sparse_indefinite])
     reference = _newton_direction(hess, grad)
-    compiled = torch.stack([torch.from_numpy(fp._direction(h.numpy(), g.numpy())) for h, g in zip(hess, grad)])
+    compiled = torch.stack([torch.from_numpy(fp._direction(h.numpy(), g.numpy(), fp._solver_scratch(n)))
+                            for h, g in zip(hess, grad)])
     torch.testing.assert_close(compiled, reference, rtol=1e-8, atol=1e-10)
 
 
@@ -228,7 +238,8 @@ def test_hinge_correction_matches_the_trial_point_of_the_torch_path():
         fp._hinge_stencils(pb, model, r0, jr0)
         fp._hinge_along(jr0, model, sb, along)
         reach = float((step[b, :, :2].norm(dim=-1) + radius * step[b, :, 2].abs()).max())
-        compiled.append(torch.from_numpy(fp._hinge_correction(pb + sb, r0 + along, model, reach, r, jr, gram)))
+        compiled.append(torch.from_numpy(fp._hinge_correction(pb + sb, r0 + along, model, reach, r, jr, gram,
+                                                                   fp._solver_scratch(gram.shape[0]))))
     compiled = torch.stack(compiled)
     torch.testing.assert_close(compiled, reference, rtol=1e-10, atol=1e-12)
     assert (reference - (p + step)).abs().amax((1, 2)).gt(1e-9).sum() > 16  # the correction acted on most
