@@ -232,13 +232,15 @@ def ensure_datasets(runs: list[Run], out: Path, workers: int, on_ray: list[str])
 
 
 def seconds_per_interaction(run: Run, out: Path) -> float | None:
-    """Measured cost of one interaction of ``run``: the runs on disk of the same task, learner and method
-    (else of the task and learner, else of the learner on any task), each timed by its logged time split at
-    its last evaluation; ``None`` without any."""
+    """Measured cost of one interaction of ``run``: the median over the runs on disk of the same learner and
+    task and the nearest kind that has any: its own folder, else its method and algorithm in any simulator or
+    variant (``rtg-ddqn*``), else its algorithm, else the task, else the learner on any task; each run timed
+    by its logged time split at its last evaluation. ``None`` without any."""
     def rate(pattern: str) -> list[float]:
         rows = [last_row(f) for f in (out / run.learner).glob(pattern)]
         return [sum(v for k, v in r.items() if k.startswith("time_")) / budget(r) for r in rows if r]
-    measured = rate(f"{run.task}/{run.name}/seed*") or rate(f"{run.task}/*/seed*") or rate("*/*/seed*")
+    kinds = [run.name, f"{run_name(run.method, run.algo)}*"] + [f"*-{run.algo}*"] * METHOD[run.method].interacts + ["*"]
+    measured = next((m for m in (rate(f"{run.task}/{kind}/seed*") for kind in kinds) if m), None) or rate("*/*/seed*")
     return statistics.median(measured) if measured else None
 
 

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -148,3 +149,24 @@ def test_an_unfinished_run_resumes_from_its_checkpoint_and_starts_again_without_
     assert reproduce.status(run, tmp_path) == ("todo", 0)  # a fresh clone: the logs without their checkpoint
     (folder / "checkpoint.pt").write_bytes(b"")
     assert reproduce.status(run, tmp_path) == ("unfinished", 75_008)
+
+
+def test_a_run_without_runs_of_its_own_is_costed_from_the_nearest_kind_on_disk(tmp_path):
+    reproduce = _reproduce_module()
+
+    def fake_run(name: str, seconds_per_interaction: float, task: str = "artmanip") -> None:
+        folder = tmp_path / "best" / task / name / "seed0"
+        folder.mkdir(parents=True)
+        row = {"budget": 1000, "interactions": 1000, "time_env_s": 1000 * seconds_per_interaction}
+        (folder / "metrics.jsonl").write_text(json.dumps(row) + "\n")
+
+    fake_run("rtg-ddqn-box2d", 0.005)
+    fake_run("vanilla-ddqn-box2d", 0.004)
+    fake_run("rtg-td3", 0.018)
+    cost = lambda method, algo, simulator="native": reproduce.seconds_per_interaction(  # noqa: E731
+        reproduce.Run("best", "artmanip", algo, method, 0, simulator=simulator), tmp_path)
+    assert cost("rtg", "ddqn", "box2d") == 0.005  # its own folder
+    assert cost("rtg", "ddqn", "box2d-viscous") == 0.005  # its method and algorithm in another simulator
+    assert cost("vanilla", "td3") == 0.018  # its algorithm
+    assert cost("bc", "ddqn") == statistics.median([0.004, 0.005, 0.018])  # the task
+    assert reproduce.seconds_per_interaction(reproduce.Run("best", "sorting", "dqn", "rtg", 0), tmp_path) == 0.005
