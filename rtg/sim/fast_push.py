@@ -95,8 +95,8 @@ def _cholesky(a, low, first):
 
     Row r of the factor is zero left of row r's first non-zero of ``a`` (``first[r]``, its envelope),
     so only the products inside both rows' envelopes are summed, in the dense order: the same
-    factor, at a third of the dense cost for the block-sparse Hessians of a few touching bodies.
-    Entries of ``low`` left of the envelope are not written (:func:`_cholesky_solve` reads none)."""
+    factor, cheaper for the block-sparse Hessians of a few touching bodies. Entries of ``low``
+    left of the envelope are not written (:func:`_cholesky_solve` reads none)."""
     n = a.shape[0]
     for r in range(n):
         f = 0
