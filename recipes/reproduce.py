@@ -233,13 +233,16 @@ def ensure_datasets(runs: list[Run], out: Path, workers: int, on_ray: list[str])
 
 def seconds_per_interaction(run: Run, out: Path) -> float | None:
     """Measured cost of one interaction of ``run``: the median over the runs on disk of the same learner and
-    task and the nearest kind that has any: its own folder, else its method and algorithm in any simulator or
-    variant (``rtg-ddqn*``), else its algorithm, else the task, else the learner on any task; each run timed
-    by its logged time split at its last evaluation. ``None`` without any."""
+    task and the nearest kind that has any: its own folder, else the folders that share the longest prefix
+    of its name (``rtg-ddqn-box2d*`` for ``rtg-ddqn-box2d-viscous``, down to ``rtg-ddqn*``), else its
+    algorithm, else the task, else the learner on any task; each run timed by its logged time split at its
+    last evaluation. ``None`` without any."""
     def rate(pattern: str) -> list[float]:
         rows = [last_row(f) for f in (out / run.learner).glob(pattern)]
         return [sum(v for k, v in r.items() if k.startswith("time_")) / budget(r) for r in rows if r]
-    kinds = [run.name, f"{run_name(run.method, run.algo)}*"] + [f"*-{run.algo}*"] * METHOD[run.method].interacts + ["*"]
+    parts, shortest = run.name.split("-"), len(run_name(run.method, run.algo).split("-"))
+    prefixes = ["-".join(parts[:k]) + "*" for k in range(len(parts), shortest - 1, -1)]
+    kinds = [run.name, *prefixes] + [f"*-{run.algo}*"] * METHOD[run.method].interacts + ["*"]
     measured = next((m for m in (rate(f"{run.task}/{kind}/seed*") for kind in kinds) if m), None) or rate("*/*/seed*")
     return statistics.median(measured) if measured else None
 

@@ -160,13 +160,16 @@ def test_a_run_without_runs_of_its_own_is_costed_from_the_nearest_kind_on_disk(t
         row = {"budget": 1000, "interactions": 1000, "time_env_s": 1000 * seconds_per_interaction}
         (folder / "metrics.jsonl").write_text(json.dumps(row) + "\n")
 
+    fake_run("rtg-ddqn", 0.010)
     fake_run("rtg-ddqn-box2d", 0.005)
     fake_run("vanilla-ddqn-box2d", 0.004)
     fake_run("rtg-td3", 0.018)
     cost = lambda method, algo, simulator="native": reproduce.seconds_per_interaction(  # noqa: E731
         reproduce.Run("best", "artmanip", algo, method, 0, simulator=simulator), tmp_path)
     assert cost("rtg", "ddqn", "box2d") == 0.005  # its own folder
-    assert cost("rtg", "ddqn", "box2d-viscous") == 0.005  # its method and algorithm in another simulator
+    assert cost("rtg", "ddqn", "box2d-viscous") == 0.005  # the longest shared prefix: rtg-ddqn-box2d*
+    assert cost("vanilla", "ddqn") == 0.004  # its method and algorithm in another simulator
     assert cost("vanilla", "td3") == 0.018  # its algorithm
-    assert cost("bc", "ddqn") == statistics.median([0.004, 0.005, 0.018])  # the task
-    assert reproduce.seconds_per_interaction(reproduce.Run("best", "sorting", "dqn", "rtg", 0), tmp_path) == 0.005
+    assert cost("bc", "ddqn") == statistics.median([0.010, 0.004, 0.005, 0.018])  # the task
+    assert reproduce.seconds_per_interaction(reproduce.Run("best", "sorting", "dqn", "rtg", 0),
+                                             tmp_path) == statistics.median([0.010, 0.004, 0.005, 0.018])
