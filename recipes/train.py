@@ -150,8 +150,7 @@ class Config:
     seed: int = 0
     interactions: int = 350_000  # Table 2 (400k for ArtManip)
     num_envs: int = 32  # (not in the paper) envs stepped at once; 4x fewer calls than 8 for the same interactions
-    simulator: str = "native"  # the env's physics: "native" (rtg.sim) | "box2d" (the twin; the RTG data stays
-    # native) | "box2d-viscous" (the twin with this simulator's viscous table friction)
+    simulator: str = "native"  # the env's physics (rtg.envs.DYNAMICS_BACKENDS); the RTG data stays native
     gamma: float | None = None  # None: Table 2's value for the task
     lr: float | None = None  # None: the preset's (Table 2's 5e-5; 3e-4 for the best TD3)
     batch_size: int = 512
