@@ -121,7 +121,9 @@ class Experiment(NamedTuple):
     study: bool = False  # drawn in a figure of its own (<out>/figures/<name>.png), not in the main panels
 
 
-BEAMS = [(b, d) for b in (1, 2, 4, 8) for d in (4, 8, 16)]  # Figure 9's (B, D); (8, 16) is the task's dataset
+# Figure 9's (B, D), one factor at a time as the paper reads it ("robust across a wide range of beam breadths
+# and moderate changes in depth"): B at the task's depth 16, D at its breadth 8; (8, 16) is the task's dataset.
+BEAMS = [(b, 16) for b in (1, 2, 4, 8)] + [(8, d) for d in (4, 8)]
 EXPERIMENTS = {
     "main": Experiment("Figures 3-5: RTG-DDQN, RTG-DQN, DDQN and DQN with the project's best learner, and RTG-DDQN "
                        "and DDQN with the paper's Table 2 learner",
@@ -154,7 +156,8 @@ EXPERIMENTS = {
                           lambda tasks, seeds: _runs("best", [("ddqn", "backplay"), ("ddqn", "rtg")], tasks, seeds),
                           STUDY_TASKS, study=True),
     "figure9": Experiment("Figure 9, beam ablation: RTG-DDQN on datasets of the same size searched with breadth B "
-                          "and depth D (folders rtg-ddqn-b<B>-d<D>), beside what each cost to generate",
+                          "1-8 at depth 16 and depth D 4-16 at breadth 8 (folders rtg-ddqn-b<B>-d<D>), beside what "
+                          "each cost to generate",
                           lambda tasks, seeds: [run for b, d in BEAMS for run in _runs(
                               "best", [("ddqn", "rtg")], tasks, seeds, search=None if (b, d) == (8, 16) else (b, d))],
                           STUDY_TASKS, study=True),

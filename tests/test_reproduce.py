@@ -80,12 +80,13 @@ def test_the_studies_declare_their_simulator_dataset_and_folders():
     assert {r.dataset for r in td3} == {"data/artmanip-continuous"} and all(
         r.generation[-2:] == ["--action-mode", "continuous"] for r in td3)
     beams = {r.search: r for r in reproduce.EXPERIMENTS["figure9"].runs(["artmanip"], [0])}
-    assert len(beams) == 12 and beams[None].dataset == "data/artmanip" and (8, 16) not in beams  # the task's own
-    run = beams[2, 4]
+    assert set(beams) == {(1, 16), (2, 16), (4, 16), (8, 4), (8, 8), None}  # None: the task's own, (8, 16)
+    assert beams[None].dataset == "data/artmanip"
+    run = beams[8, 4]
     assert (run.name, run.dataset, run.config(Path("results")).tag) == (
-        "rtg-ddqn-b2-d4", "data/artmanip-b2-d4", "b2-d4")
-    assert run.generation == reproduce.DATASETS["artmanip"] + ["--breadth", "2", "--depth", "4"]
-    assert run.folder(Path("results")) == Path("results/best/artmanip/rtg-ddqn-b2-d4/seed0")
+        "rtg-ddqn-b8-d4", "data/artmanip-b8-d4", "b8-d4")
+    assert run.generation == reproduce.DATASETS["artmanip"] + ["--breadth", "8", "--depth", "4"]
+    assert run.folder(Path("results")) == Path("results/best/artmanip/rtg-ddqn-b8-d4/seed0")
     assert reproduce.EXPERIMENTS["figure8"].tasks == ("artmanip",) and reproduce.EXPERIMENTS["main"].tasks == (
         "gathering", "sorting", "artmanip")
     ablation = {r.name: r for r in reproduce.EXPERIMENTS["offline-until"].runs(["sorting"], [1])}
