@@ -26,7 +26,8 @@ redraws, from every run on disk (not only the ones this call selected), the figu
 task (``<--out>/figures/<metric>.png``), each task's ``<--out>/<task>/summary.csv`` (a row per run)
 and ``<--out>/summary.md``: per experiment, final success as mean ± std over seeds, a row per
 method and learner, a column per task; a study also gets its own figure (``<--out>/figures/<experiment>.png``)
-and the beam ablation a table of what each dataset cost to generate.
+and the beam ablation its final success against B, D and each dataset's generation time
+(``<--out>/figures/figure9-budget.png``) and a table of what each dataset cost to generate.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from plot import METRICS, SUMMARY_COLUMNS, budget, draw, label, read_log, read_runs, summary_rows  # noqa: E402
 from train import METHOD, PAPER_LEARNER, PRESETS, Config, differing_options, run_name, validate  # noqa: E402
 
-from rtg.search import read_metadata  # noqa: E402
+from rtg.search import SearchSettings, read_metadata  # noqa: E402
 from rtg.search.dataset import is_complete  # noqa: E402
 
 RECIPES = Path(__file__).parent
@@ -124,6 +125,7 @@ class Experiment(NamedTuple):
 # Figure 9's (B, D), one factor at a time as the paper reads it ("robust across a wide range of beam breadths
 # and moderate changes in depth"): B at the task's depth 16, D at its breadth 8; (8, 16) is the task's dataset.
 BEAMS = [(b, 16) for b in (1, 2, 4, 8)] + [(8, d) for d in (4, 8)]
+TASK_BEAM = (SearchSettings.breadth, SearchSettings.depth)  # the (B, D) of DATASETS' commands: generate.py's defaults
 EXPERIMENTS = {
     "main": Experiment("Figures 3-5: RTG-DDQN, RTG-DQN, DDQN and DQN with the project's best learner, and RTG-DDQN "
                        "and DDQN with the paper's Table 2 learner",
@@ -159,7 +161,7 @@ EXPERIMENTS = {
                           "1-8 at depth 16 and depth D 4-16 at breadth 8 (folders rtg-ddqn-b<B>-d<D>), beside what "
                           "each cost to generate",
                           lambda tasks, seeds: [run for b, d in BEAMS for run in _runs(
-                              "best", [("ddqn", "rtg")], tasks, seeds, search=None if (b, d) == (8, 16) else (b, d))],
+                              "best", [("ddqn", "rtg")], tasks, seeds, search=None if (b, d) == TASK_BEAM else (b, d))],
                           STUDY_TASKS, study=True),
     "offline-until": Experiment("an ablation (not in the paper): RTG-DDQN with its offline data (batch share and "
                                 "reset pool) for the first 100k interactions only, beside RTG-DDQN and RCG: is the "
@@ -343,7 +345,8 @@ def write_results(out: Path, interactions: int | None) -> None:
             write_study(out, name, runs)
             sections[-1] += f"\n![{name}](figures/{name}.png)\n"
         if any(r.search for r in runs):
-            sections[-1] += "\n" + dataset_costs(runs)
+            draw_beams(beam_points(out, runs, budgets), out / "figures" / f"{name}-budget.png")
+            sections[-1] += f"\n![{name} at the budget](figures/{name}-budget.png)\n\n" + dataset_costs(runs)
     (out / "summary.md").write_text("\n".join(sections))
 
 
@@ -369,6 +372,60 @@ def write_study(out: Path, name: str, runs: list[Run]) -> None:
     draw(panels, "success_rate", out / "figures" / f"{name}.png")
     for task, rows in tables.items():
         write_summary(out / task / f"{name}.csv", rows)
+
+
+def beam_points(out: Path, runs: list[Run], budgets: dict[str, int]) -> dict[str, dict[tuple[int, int], dict]]:
+    """Per task and (B, D) of the beam ablation's ``runs``: ``{"success": [final success of each seed at the
+    budget], "minutes": its dataset's generation wall (None before it is generated)}``."""
+    points: dict[str, dict[tuple[int, int], dict]] = {}
+    for run in runs:
+        meta = Path(run.dataset) / "metadata.json"
+        point = points.setdefault(run.task, {}).setdefault(run.search or TASK_BEAM, {
+            "success": [], "minutes": read_metadata(Path(run.dataset))["wall_s"] / 60 if meta.exists() else None})
+        last = last_row(run.folder(out))
+        if last and budget(last) >= budgets[run.task]:
+            point["success"].append(last["success_rate"])
+    return points
+
+
+def draw_beams(points: dict[str, dict[tuple[int, int], dict]], path: Path) -> None:
+    """Figure 9 at the budget, a row per task: final success (mean ± std over seeds) against the breadth B at
+    the task's depth, against the depth D at its breadth, and against the wall time its dataset took to
+    generate (what the search cost, as the paper's reviewers asked). Only (B, D) with a finished seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(points), 3, figsize=(13, 3.6 * len(points)), squeeze=False, sharey=True)
+    for row, (task, beams) in zip(axes, points.items(), strict=True):
+        done = {beam: p for beam, p in sorted(beams.items()) if p["success"]}
+        mean = {beam: 100 * statistics.mean(p["success"]) for beam, p in done.items()}
+        std = {beam: 100 * statistics.pstdev(p["success"]) for beam, p in done.items()}
+        for ax, axis, fixed, name in ((row[0], 0, 1, "breadth B"), (row[1], 1, 0, "depth D")):
+            swept = [beam for beam in done if beam[fixed] == TASK_BEAM[fixed]]
+            ax.errorbar([b[axis] for b in swept], [mean[b] for b in swept], [std[b] for b in swept], marker="o",
+                        capsize=3)
+            ax.set_xscale("log", base=2)
+            ax.set_xticks([b[axis] for b in swept], [str(b[axis]) for b in swept])
+            ax.set_xlabel(f"{name} ({'D' if fixed else 'B'} = {TASK_BEAM[fixed]})")
+            ax.set_title(task)
+        timed = [beam for beam in done if done[beam]["minutes"] is not None]
+        row[2].errorbar([done[b]["minutes"] for b in timed], [mean[b] for b in timed], [std[b] for b in timed],
+                        linestyle="none", marker="o", capsize=3)
+        for beam in timed:
+            row[2].annotate(f"B{beam[0]} D{beam[1]}", (done[beam]["minutes"], mean[beam]), fontsize="small",
+                            textcoords="offset points", xytext=(4, 4))
+        row[2].set_xlabel("dataset generation wall (min)")
+        row[2].set_title(f"{task}: what each search cost")
+        row[0].set_ylabel("final success (%)")
+        for ax in row:
+            ax.set_ylim(0, 105)
+            ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def dataset_costs(runs: list[Run]) -> str:

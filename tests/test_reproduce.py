@@ -140,6 +140,33 @@ def test_a_study_gets_its_figure_and_summary_once_a_run_of_its_own_is_on_disk(tm
     assert " min | 1 | 48 | " in table  # one node expanded, its 48 pushes reversed
 
 
+
+def test_the_beam_ablation_is_drawn_at_the_budget_per_breadth_and_depth(tmp_path, monkeypatch):
+    reproduce = _reproduce_module()
+    monkeypatch.chdir(tmp_path)  # (its datasets, none generated here, are read relative to the checkout)
+    out = tmp_path / "results"
+    for name, seed, final in (("rtg-ddqn", 0, 0.9), ("rtg-ddqn", 1, 0.7), ("rtg-ddqn-b1-d16", 0, 0.4),
+                              ("rtg-ddqn-b8-d4", 0, 0.6)):
+        folder = out / "best" / "artmanip" / name / f"seed{seed}"
+        folder.mkdir(parents=True)
+        rows = [{"budget": b, "interactions": b, "grad_steps": b // 4, "success_rate": v, "episode_length": 20.0,
+                 "return": v} for b, v in ((200_000, 0.1), (400_000, final))]
+        (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    short = out / "best" / "artmanip" / "rtg-ddqn-b2-d16" / "seed0"  # (short of the budget: not a point yet)
+    short.mkdir(parents=True)
+    (short / "metrics.jsonl").write_text(json.dumps({"budget": 200_000, "interactions": 200_000, "grad_steps": 1,
+                                                     "success_rate": 1.0, "episode_length": 9.0, "return": 1.0}) + "\n")
+    runs = reproduce.EXPERIMENTS["figure9"].runs(["artmanip"], [0, 1])
+    points = reproduce.beam_points(out, runs, {"artmanip": 400_000})["artmanip"]
+    assert reproduce.TASK_BEAM == (8, 16) and set(points) == set(reproduce.BEAMS)
+    assert points[8, 16]["success"] == [0.9, 0.7] and points[1, 16]["success"] == [0.4]
+    assert points[2, 16]["success"] == [] and points[8, 4]["minutes"] is None  # not generated here
+    reproduce.write_results(out, None)
+    summary = (out / "summary.md").read_text()
+    assert "figures/figure9-budget.png" in summary and (out / "figures" / "figure9-budget.png").stat().st_size > 0
+    assert "| data/artmanip-b1-d16 | | | not generated |" in summary
+
+
 def test_an_unfinished_run_resumes_from_its_checkpoint_and_starts_again_without_one(tmp_path):
     reproduce = _reproduce_module()
     run = reproduce.Run("best", "sorting", "ddqn", "vanilla", 0)
