@@ -54,14 +54,22 @@ def read_runs(root: Path) -> tuple[dict[str, dict[int, list[dict]]], dict[tuple[
 
 
 def machine(run: Path) -> tuple[str, str]:
-    """``(CPU model with its bf16 flags, precision)`` of the run at ``run`` (its ``run.json``)."""
+    """``(CPU, precision)`` of the run at ``run`` (its ``run.json``): the CPU model, family and bf16 flags, and
+    where the run was resumed on another CPU, each with the budget it took over at."""
     info = run / "run.json"
     if not info.exists():
         return "unrecorded", "unrecorded"
     saved = json.loads(info.read_text())
-    cpu = saved["machine"]
-    flags = [f for f in cpu["cpu_flags"] if f.startswith(("amx", "avx512"))] or ["no avx512 / amx"]
-    return f"{cpu['cpu']} ({', '.join(flags)})", saved["precision"]
+
+    def name(cpu: dict) -> str:
+        flags = [f for f in cpu["cpu_flags"] if f.startswith(("amx", "avx512"))] or ["no avx512 / amx"]
+        return " ".join(filter(None, [cpu["cpu"], cpu.get("cpu_id")])) + f" ({', '.join(flags)})"
+
+    parts: list[tuple[str, int]] = []  # (CPU, budget from which it trained the run), a new one at each change
+    for session in saved.get("sessions") or [{"machine": saved["machine"], "from_budget": 0}]:
+        if not parts or parts[-1][0] != name(session["machine"]):
+            parts.append((name(session["machine"]), session["from_budget"]))
+    return " then ".join(cpu + (f" from {start}" if start else "") for cpu, start in parts), saved["precision"]
 
 
 def curve(seeds: dict[int, list[dict]], metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -25,7 +25,7 @@ of ``--eval-episodes`` initial states. Logs go to ``<--out>/<task>/<method>-<alg
 (``<method>`` alone for ``bc`` and ``cql``; ``-<simulator>`` appended for a Box2D twin, and
 ``-<tag>`` for ``--tag``, which keeps variants such as datasets of other search settings apart):
 ``run.json`` (the options, written first: a folder of another run is refused before anything in
-it is touched), ``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one row per evaluation),
+it is touched; and each start's budget, time, machine and code commit), ``metrics.csv`` and ``metrics.jsonl`` (the source of truth, one row per evaluation),
 a checkpoint after every evaluation (the run resumes from it when started again with the same
 options; killed at any moment, a resumed run gives the uninterrupted run's metrics) and, with
 ``--wandb``, an offline W&B run. ``--precision auto`` trains in bfloat16 only where the CPU has
@@ -52,6 +52,7 @@ import time
 import typing
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numba
@@ -68,7 +69,7 @@ from rtg.data import MixedReplayBuffer, prioritized_buffer
 from rtg.envs import PushEnv
 from rtg.envs.dynamics import DYNAMICS_BACKENDS
 from rtg.files import atomic_write_text, exclusive_lock
-from rtg.machine import PRECISION_CHOICES, choose_precision, machine_info, torch_threads
+from rtg.machine import PRECISION_CHOICES, choose_precision, code_version, machine_info, torch_threads
 from rtg.search import generate_dataset, load_dataset, pushes_to_goal, read_metadata, return_lower_bound
 from rtg.search.dataset import is_complete
 from rtg.search.figures import chain
@@ -346,6 +347,16 @@ def _claim(run: Path, cfg: Config) -> tuple[str, str]:
     return precision, reason
 
 
+def _record_session(run: Path, budget: int) -> None:
+    """Append this start of the run to ``run.json``'s ``sessions``: the budget it starts from, when, on which
+    machine and code (``rtg.machine.code_version``), so a run resumed elsewhere says where each part trained."""
+    info = run / "run.json"
+    saved = json.loads(info.read_text())
+    session = {"from_budget": budget, "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+               "machine": machine_info(), "code": code_version()}
+    atomic_write_text(info, json.dumps(saved | {"sessions": [*saved.get("sessions", []), session]}, indent=1))
+
+
 def _train(cfg: Config, run: Path, method: Method) -> None:
     precision, reason = _claim(run, cfg)
     tqdm.write(f"{run}: training in {precision} ({reason})")
@@ -441,6 +452,7 @@ def _train(cfg: Config, run: Path, method: Method) -> None:
                                                                          "next_eval"))
         timing |= {k: v for k, v in ckpt["timing"].items() if k in PHASES}
         owed = ckpt.get("owed", 0.0)
+    _record_session(run, budget)
     logger = MetricsLog(run, resume_at=budget)
     wandb_run = _wandb(cfg, run) if cfg.wandb else None
 

@@ -12,6 +12,7 @@ import contextlib
 import ctypes
 import os
 import platform
+import subprocess
 import time
 import warnings
 from collections.abc import Iterator
@@ -20,8 +21,8 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["BF16_FLAGS", "PRECISION_CHOICES", "choose_precision", "cpu_flags", "cpu_id", "cpu_model", "machine_info",
-           "native_bf16", "torch_threads"]
+__all__ = ["BF16_FLAGS", "PRECISION_CHOICES", "choose_precision", "code_version", "cpu_flags", "cpu_id", "cpu_model",
+           "machine_info", "native_bf16", "torch_threads"]
 
 BF16_FLAGS = ("amx_bf16", "avx512_bf16")  # x86 CPU flags of native bfloat16 matrix arithmetic
 _REPORTED_FLAGS = ("avx", "avx2", "fma", "avx512f", "avx512_vnni", *BF16_FLAGS, "amx_tile", "amx_int8")
@@ -73,6 +74,30 @@ def machine_info() -> dict:
     return {"cpu": cpu_model(), "cpu_id": cpu_id(), "cpu_flags": [f for f in _REPORTED_FLAGS if f in flags],
             "logical_cpus": os.cpu_count(), "native_bf16": native_bf16(), "machine": platform.machine(),
             "python": platform.python_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+
+
+def code_version(root: str | Path | None = None) -> str:
+    """The code a result came from: the git commit of the checkout at ``root`` (by default the one this package
+    is imported from), ``-dirty`` where tracked files differ from it; the package's version outside a checkout.
+
+    Example:
+        >>> len(code_version()) > 0
+        True
+    """
+    root = Path(root) if root is not None else Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10)
+
+    try:
+        head = git("rev-parse", "--short=12", "HEAD")
+        if head.returncode == 0:
+            return head.stdout.strip() + ("-dirty" if git("diff", "--quiet", "HEAD", "--").returncode == 1 else "")
+    except (OSError, subprocess.TimeoutExpired):  # (no git here)
+        pass
+    from rtg import __version__
+
+    return __version__
 
 
 @cache

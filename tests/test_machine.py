@@ -1,10 +1,13 @@
 """rtg.machine: what a benchmark records of its machine, and which precision `auto` picks."""
 
+import os
+import subprocess
 import warnings
 
 import pytest
 import torch
 
+import rtg
 from rtg import machine
 
 
@@ -20,6 +23,25 @@ def test_the_cpu_id_tells_apart_generations_that_share_a_model_name(monkeypatch)
     assert (machine.cpu_model(), machine.cpu_id()) == ("AMD EPYC", "family 25 model 1")
     monkeypatch.setattr(machine, "_cpuinfo", lambda: {"Features": "fp asimd"})  # (an Arm CPU: no family)
     assert machine.cpu_id() == ""
+
+
+def test_code_version_is_the_checkout_commit_marked_dirty_by_tracked_changes_else_the_package_version(tmp_path):
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True,
+                       env=os.environ | {"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+                                         "GIT_COMMITTER_EMAIL": "t@t", "HOME": str(tmp_path)})
+
+    assert machine.code_version(tmp_path) == rtg.__version__  # not a checkout
+    git("init", "-q")
+    (tmp_path / "a.py").write_text("x = 1\n")
+    git("add", "a.py")
+    git("commit", "-qm", "a")
+    head = subprocess.run(["git", "-C", str(tmp_path), "rev-parse", "HEAD"], capture_output=True, text=True).stdout
+    assert machine.code_version(tmp_path) == head[:12]
+    (tmp_path / "b.py").write_text("untracked\n")
+    assert machine.code_version(tmp_path) == head[:12]  # (files git does not track are not the code that ran)
+    (tmp_path / "a.py").write_text("x = 2\n")
+    assert machine.code_version(tmp_path) == head[:12] + "-dirty"
 
 
 @pytest.mark.parametrize("native, speedup, expected", [(False, 9.0, "float32"), (True, 1.4, "bfloat16"),

@@ -167,6 +167,23 @@ def test_the_beam_ablation_is_drawn_at_the_budget_per_breadth_and_depth(tmp_path
     assert "| data/artmanip-b1-d16 | | | not generated |" in summary
 
 
+
+def test_a_run_resumed_on_another_cpu_names_both_in_its_summary_row(tmp_path):
+    _reproduce_module()
+    import plot
+
+    def cpu(family: int) -> dict:
+        return {"cpu": "AMD EPYC", "cpu_id": f"family {family} model 1", "cpu_flags": ["avx2"]}
+
+    sessions = [{"from_budget": 0, "machine": cpu(23)}, {"from_budget": 100_000, "machine": cpu(23)},
+                {"from_budget": 250_016, "machine": cpu(25)}]
+    (tmp_path / "run.json").write_text(json.dumps({"machine": cpu(23), "precision": "float32", "sessions": sessions}))
+    assert plot.machine(tmp_path) == ("AMD EPYC family 23 model 1 (no avx512 / amx) then "
+                                      "AMD EPYC family 25 model 1 (no avx512 / amx) from 250016", "float32")
+    (tmp_path / "run.json").write_text(json.dumps({"machine": cpu(23), "precision": "float32"}))  # (before sessions)
+    assert plot.machine(tmp_path)[0] == "AMD EPYC family 23 model 1 (no avx512 / amx)"
+
+
 def test_an_unfinished_run_resumes_from_its_checkpoint_and_starts_again_without_one(tmp_path):
     reproduce = _reproduce_module()
     run = reproduce.Run("best", "sorting", "ddqn", "vanilla", 0)

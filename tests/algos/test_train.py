@@ -237,6 +237,8 @@ def test_tiny_runs_of_every_method_complete_and_a_resumed_run_continues_the_same
     resumed = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     strip = lambda rows: [{k: v for k, v in r.items() if not k.startswith("time_")} for r in rows]
     assert strip(resumed) == strip(full)
+    sessions = json.loads((run / "run.json").read_text())["sessions"]  # each start: where it trained, on what code
+    assert [s["from_budget"] for s in sessions] == [0, 200] and all(s["code"] and s["machine"]["cpu"] for s in sessions)
     # the diagnosis reads the run's checkpoint and its dataset
     _recipe("diagnose").main([str(run / "checkpoint.pt"), "--probe-states", "32"])
     report = json.loads((run / "diagnosis.json").read_text())
