@@ -65,8 +65,11 @@ def machine(run: Path) -> tuple[str, str]:
         flags = [f for f in cpu["cpu_flags"] if f.startswith(("amx", "avx512"))] or ["no avx512 / amx"]
         return " ".join(filter(None, [cpu["cpu"], cpu.get("cpu_id")])) + f" ({', '.join(flags)})"
 
+    sessions = saved.get("sessions", [])
+    if not sessions or sessions[0]["from_budget"] > 0:  # (begun before run.json recorded its starts: its first)
+        sessions = [{"machine": saved["machine"], "from_budget": 0}, *sessions]
     parts: list[tuple[str, int]] = []  # (CPU, budget from which it trained the run), a new one at each change
-    for session in saved.get("sessions") or [{"machine": saved["machine"], "from_budget": 0}]:
+    for session in sessions:
         if not parts or parts[-1][0] != name(session["machine"]):
             parts.append((name(session["machine"]), session["from_budget"]))
     return " then ".join(cpu + (f" from {start}" if start else "") for cpu, start in parts), saved["precision"]

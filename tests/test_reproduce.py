@@ -182,6 +182,9 @@ def test_a_run_resumed_on_another_cpu_names_both_in_its_summary_row(tmp_path):
                                       "AMD EPYC family 25 model 1 (no avx512 / amx) from 250016", "float32")
     (tmp_path / "run.json").write_text(json.dumps({"machine": cpu(23), "precision": "float32"}))  # (before sessions)
     assert plot.machine(tmp_path)[0] == "AMD EPYC family 23 model 1 (no avx512 / amx)"
+    (tmp_path / "run.json").write_text(json.dumps({"machine": cpu(23), "precision": "float32",
+                                                   "sessions": sessions[2:]}))  # (begun before, resumed since)
+    assert plot.machine(tmp_path)[0].endswith("then AMD EPYC family 25 model 1 (no avx512 / amx) from 250016")
 
 
 def test_an_unfinished_run_resumes_from_its_checkpoint_and_starts_again_without_one(tmp_path):
